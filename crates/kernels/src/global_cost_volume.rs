@@ -1,0 +1,244 @@
+//! The multi-view cost at global-grid cells and at per-view ray samples
+//! (`shaders/global_cost_volume.wgsl`).
+
+use crate::Shader;
+use bytemuck::{Pod, Zeroable};
+use s2smvs_geometry::GlobalGrid;
+use s2smvs_runtime::{Gpu, GpuError, PagedTensor, Tensor};
+
+/// Feature bindings the shader has: all views must fit in this many pages.
+pub const FEATURE_PAGES: usize = 4;
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct CostParams {
+    pub views: u32,
+    pub feature_width: u32,
+    pub feature_height: u32,
+    pub views_per_page: u32,
+    pub grid: [u32; 4],
+    pub box_lo: [f32; 4],
+    pub cell: [f32; 4],
+}
+
+/// Matching features on the GPU: pixel-major `[V, h, w, 64]`, paged by views.
+pub struct GpuFeatures {
+    pub tensor: PagedTensor,
+    pub views: u32,
+    pub width: u32,
+    pub height: u32,
+}
+
+impl GpuFeatures {
+    fn params(&self, grid: [u32; 4]) -> CostParams {
+        CostParams {
+            views: self.views,
+            feature_width: self.width,
+            feature_height: self.height,
+            views_per_page: self.tensor.items_per_page as u32,
+            grid,
+            box_lo: [0.0; 4],
+            cell: [0.0; 4],
+        }
+    }
+
+    fn page_bindings(&self) -> impl Iterator<Item = (u32, wgpu::BindingResource<'_>)> {
+        let pages = &self.tensor.pages;
+        (0..FEATURE_PAGES).map(move |i| (3 + i as u32, pages.get(i).unwrap_or(&pages[0]).binding()))
+    }
+}
+
+pub struct MultiViewCost {
+    shader: Shader,
+}
+
+impl MultiViewCost {
+    pub fn new(gpu: &Gpu) -> Result<Self, GpuError> {
+        let entries = ["global_cost_volume", "sequence_to_one_cost_volume"];
+        Ok(MultiViewCost { shader: Shader::new(gpu, "global_cost_volume.wgsl", &entries)? })
+    }
+
+    /// Costs `[G_z, G_v, G_u]` at the cell centres of `grid`.
+    pub fn global(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        grid: &GlobalGrid,
+        features: &GpuFeatures,
+        cameras: &Tensor,
+        costs: &Tensor,
+    ) {
+        let [gu, gv, gz] = grid.cells;
+        let count = grid.cell_count() as u32;
+        let mut p = features.params([gu, gv, gz, count]);
+        let (lo, cell) = (grid.frustum.lo, grid.cell_size());
+        p.box_lo = [lo.x as f32, lo.y as f32, lo.z as f32, 0.0];
+        p.cell = [cell.x as f32, cell.y as f32, cell.z as f32, 0.0];
+        let params = gpu.uniform("global_cost_volume", &p);
+        let mut bindings =
+            vec![(0, params.as_entire_binding()), (1, cameras.binding()), (7, costs.binding())];
+        bindings.extend(features.page_bindings());
+        self.shader.dispatch(gpu, pass, "global_cost_volume", &bindings, count as u64);
+    }
+
+    /// Sequence-to-one volumes `[V, T, h, w]`: every view as the reference, its
+    /// `width x height` cell grid swept through `depths` `[T]`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn sequence_to_one(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        width: u32,
+        height: u32,
+        hypotheses: u32,
+        features: &GpuFeatures,
+        cameras: &Tensor,
+        depths: &Tensor,
+        costs: &Tensor,
+    ) {
+        let count = features.views * hypotheses * width * height;
+        let p = features.params([width, height, hypotheses, count]);
+        let params = gpu.uniform("sequence_to_one_cost_volume", &p);
+        let mut bindings = vec![
+            (0, params.as_entire_binding()),
+            (1, cameras.binding()),
+            (2, depths.binding()),
+            (7, costs.binding()),
+        ];
+        bindings.extend(features.page_bindings());
+        self.shader.dispatch(gpu, pass, "sequence_to_one_cost_volume", &bindings, count as u64);
+    }
+}
+
+/// Uploads pixel-major features `[V, h, w, 64]` in as few pages as the binding limit allows.
+pub fn upload_features(
+    gpu: &Gpu,
+    data: &[f32],
+    views: u32,
+    width: u32,
+    height: u32,
+) -> Result<GpuFeatures, GpuError> {
+    let tensor = gpu.upload_paged("features", data, views as usize, FEATURE_PAGES)?;
+    Ok(GpuFeatures { tensor, views, width, height })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ray_map::upload_cameras;
+    use crate::test_scenes::{self, assert_samples_close, run};
+    use s2smvs_geometry::{DepthRange, FrustumBox};
+    use s2smvs_reference::cost_volume as reference;
+    use s2smvs_reference::features::ncc_features;
+
+    /// The cost is a mean of NCC products (|value| <= 1) accumulated over up to 8 views
+    /// x 4 taps x 64 channels in f32; 2e-5 absolute covers that summation. Samples whose
+    /// visibility decision is within 1e-3 px of an image border are not compared: f32
+    /// projection may decide them either way.
+    const COST_TOLERANCE: f32 = 2e-5;
+
+    fn scene(
+        views: usize,
+        w: u32,
+        h: u32,
+    ) -> (Vec<s2smvs_geometry::Camera>, s2smvs_reference::features::FeatureMaps) {
+        let cams = test_scenes::diverse_cameras(views, w, h);
+        let images = test_scenes::textured_images(views, w, h, 11);
+        (cams, ncc_features(&images, views, w, h, 4))
+    }
+
+    #[test]
+    fn global_volume_matches_the_reference() {
+        let gpu = test_scenes::gpu();
+        let kernel = MultiViewCost::new(gpu).unwrap();
+        for views in [2usize, 3, 8] {
+            let (cams, features) = scene(views, 66, 50);
+            let range = DepthRange::new(0.5, 20.0).unwrap();
+            let expected = reference::global_cost_volume(&features, &cams, &range, 9).unwrap();
+            let gpu_features =
+                upload_features(gpu, &features.data, views as u32, features.width, features.height).unwrap();
+            let cameras = upload_cameras(gpu, &cams).unwrap();
+            let costs = gpu.zeros("global", 4 * expected.grid.cell_count() as u64).unwrap();
+            run(gpu, |pass| kernel.global(gpu, pass, &expected.grid, &gpu_features, &cameras, &costs));
+            let got = gpu.read::<f32>(&costs).unwrap();
+            assert_samples_close(
+                &format!("global volume, {views} views"),
+                &got,
+                &expected.values,
+                COST_TOLERANCE,
+            );
+        }
+    }
+
+    #[test]
+    fn sequence_to_one_volumes_match_the_reference() {
+        let gpu = test_scenes::gpu();
+        let kernel = MultiViewCost::new(gpu).unwrap();
+        for views in [2usize, 3] {
+            let (cams, features) = scene(views, 74, 46);
+            let range = DepthRange::new(0.5, 20.0).unwrap();
+            let t = 7;
+            let depths: Vec<f32> = range.hypotheses(t).iter().map(|d| *d as f32).collect();
+            let (w, h) = (features.width, features.height);
+            let expected = reference::sequence_to_one_volumes(&features, &cams, &range, t, w, h);
+            let gpu_features = upload_features(gpu, &features.data, views as u32, w, h).unwrap();
+            let cameras = upload_cameras(gpu, &cams).unwrap();
+            let depth_gpu = gpu.upload("depths", &depths).unwrap();
+            let costs = gpu.zeros("seq2one", 4 * expected.len() as u64).unwrap();
+            run(gpu, |pass| {
+                kernel.sequence_to_one(gpu, pass, w, h, t as u32, &gpu_features, &cameras, &depth_gpu, &costs)
+            });
+            let got = gpu.read::<f32>(&costs).unwrap();
+            assert_samples_close(&format!("sequence-to-one, {views} views"), &got, &expected, COST_TOLERANCE);
+        }
+    }
+
+    #[test]
+    fn views_that_share_nothing_give_zero_cost() {
+        let gpu = test_scenes::gpu();
+        let kernel = MultiViewCost::new(gpu).unwrap();
+        let cams = test_scenes::opposed_cameras(40, 32);
+        let images = test_scenes::textured_images(2, 40, 32, 3);
+        let features = ncc_features(&images, 2, 40, 32, 4);
+        let range = DepthRange::new(0.5, 20.0).unwrap();
+        let frustum = FrustumBox::from_samples(&cams, &range, 5, 4).unwrap();
+        let grid = GlobalGrid::new(frustum, &cams[0], 5);
+        let gpu_features = upload_features(gpu, &features.data, 2, 10, 8).unwrap();
+        let cameras = upload_cameras(gpu, &cams).unwrap();
+        let costs = gpu.zeros("global", 4 * grid.cell_count() as u64).unwrap();
+        run(gpu, |pass| kernel.global(gpu, pass, &grid, &gpu_features, &cameras, &costs));
+        assert!(gpu.read::<f32>(&costs).unwrap().iter().all(|c| *c == 0.0), "no cell is seen by two views");
+    }
+
+    #[test]
+    fn features_split_over_pages_give_the_same_costs() {
+        let gpu = test_scenes::gpu();
+        let kernel = MultiViewCost::new(gpu).unwrap();
+        let (cams, features) = scene(8, 48, 40);
+        let range = DepthRange::new(0.5, 20.0).unwrap();
+        let expected = reference::global_cost_volume(&features, &cams, &range, 5).unwrap();
+        // Pages of 3, 3 and 2 views, as when the feature maps exceed one binding.
+        let per_view = features.data.len() / 8;
+        let pages = features
+            .data
+            .chunks(per_view * 3)
+            .map(|c| gpu.upload("page", c))
+            .collect::<Result<Vec<_>, _>>()
+            .unwrap();
+        let paged = GpuFeatures {
+            tensor: PagedTensor { pages, items_per_page: 3 },
+            views: 8,
+            width: features.width,
+            height: features.height,
+        };
+        let cameras = upload_cameras(gpu, &cams).unwrap();
+        let costs = gpu.zeros("global", 4 * expected.grid.cell_count() as u64).unwrap();
+        run(gpu, |pass| kernel.global(gpu, pass, &expected.grid, &paged, &cameras, &costs));
+        assert_samples_close(
+            "paged features",
+            &gpu.read::<f32>(&costs).unwrap(),
+            &expected.values,
+            COST_TOLERANCE,
+        );
+    }
+}

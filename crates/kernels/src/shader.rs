@@ -1,0 +1,115 @@
+use s2smvs_runtime::{dispatch_grid, Gpu, GpuError};
+
+const COMMON: &str = include_str!("../../../shaders/common.wgsl");
+
+/// Every kernel family's WGSL source by file name, without the common prelude.
+pub const SOURCES: &[(&str, &str)] = &[
+    ("ray_map.wgsl", include_str!("../../../shaders/ray_map.wgsl")),
+    ("ncc_features.wgsl", include_str!("../../../shaders/ncc_features.wgsl")),
+    ("frustum_bounds.wgsl", include_str!("../../../shaders/frustum_bounds.wgsl")),
+    ("global_cost_volume.wgsl", include_str!("../../../shaders/global_cost_volume.wgsl")),
+    ("view_volumes.wgsl", include_str!("../../../shaders/view_volumes.wgsl")),
+    ("classical_depth.wgsl", include_str!("../../../shaders/classical_depth.wgsl")),
+];
+
+/// Threads per workgroup of every 1D kernel (`WORKGROUP` in common.wgsl).
+pub const WORKGROUP: u64 = 64;
+
+/// One kernel family compiled on a device: its entry points as compute pipelines
+/// whose bind group layouts are derived from the shader.
+pub struct Shader {
+    pipelines: Vec<(&'static str, wgpu::ComputePipeline)>,
+}
+
+impl Shader {
+    /// The WGSL that is compiled for `file`: the common prelude, then the family.
+    pub fn source(file: &str) -> String {
+        let body = SOURCES.iter().find(|(name, _)| *name == file).map(|(_, s)| *s).unwrap_or_default();
+        format!("{COMMON}\n{body}")
+    }
+
+    pub fn new(gpu: &Gpu, file: &str, entries: &[&'static str]) -> Result<Shader, GpuError> {
+        gpu.checked(file, || {
+            let module = gpu.device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some(file),
+                source: wgpu::ShaderSource::Wgsl(Self::source(file).into()),
+            });
+            let pipelines = entries
+                .iter()
+                .map(|entry| {
+                    let pipeline = gpu.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                        label: Some(entry),
+                        layout: None,
+                        module: &module,
+                        entry_point: Some(entry),
+                        compilation_options: Default::default(),
+                        cache: None,
+                    });
+                    (*entry, pipeline)
+                })
+                .collect();
+            Shader { pipelines }
+        })
+    }
+
+    fn pipeline(&self, entry: &str) -> &wgpu::ComputePipeline {
+        &self.pipelines.iter().find(|(name, _)| *name == entry).expect("entry compiled in Shader::new").1
+    }
+
+    /// Binds `resources` (binding index, resource) for `entry` and dispatches one
+    /// thread per item of `threads`, folding the grid past the per-dimension limit.
+    pub fn dispatch(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        entry: &str,
+        resources: &[(u32, wgpu::BindingResource<'_>)],
+        threads: u64,
+    ) {
+        let pipeline = self.pipeline(entry);
+        let entries: Vec<wgpu::BindGroupEntry<'_>> = resources
+            .iter()
+            .map(|(binding, resource)| wgpu::BindGroupEntry { binding: *binding, resource: resource.clone() })
+            .collect();
+        let bind_group = gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(entry),
+            layout: &pipeline.get_bind_group_layout(0),
+            entries: &entries,
+        });
+        let [x, y, z] = dispatch_grid(threads.div_ceil(WORKGROUP), gpu.report.max_workgroups_per_dimension);
+        pass.set_pipeline(pipeline);
+        pass.set_bind_group(0, &bind_group, &[]);
+        pass.dispatch_workgroups(x, y, z);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every shipped WGSL file parses and validates with naga on its own, so a broken
+    /// kernel fails here with naga's message rather than at pipeline creation.
+    #[test]
+    fn every_kernel_family_validates_with_naga() {
+        let shader_dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shaders");
+        let mut on_disk: Vec<String> = std::fs::read_dir(shader_dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .filter(|n| n.ends_with(".wgsl") && n != "common.wgsl")
+            .collect();
+        on_disk.sort();
+        let mut listed: Vec<String> = SOURCES.iter().map(|(n, _)| n.to_string()).collect();
+        listed.sort();
+        assert_eq!(on_disk, listed, "every file in shaders/ is compiled by the kernels crate");
+        for (file, _) in SOURCES {
+            let module = naga::front::wgsl::parse_str(&Shader::source(file))
+                .unwrap_or_else(|e| panic!("{file}: {}", e.emit_to_string(&Shader::source(file))));
+            naga::valid::Validator::new(
+                naga::valid::ValidationFlags::all(),
+                naga::valid::Capabilities::empty(),
+            )
+            .validate(&module)
+            .unwrap_or_else(|e| panic!("{file}: {e:?}"));
+        }
+    }
+}

@@ -1,0 +1,105 @@
+//! Weight-free depth from per-view cost volumes (MODEL.md §4).
+
+use s2smvs_geometry::DepthRange;
+
+/// Low-resolution depth and confidence of each cell of per-view volumes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CellDepth {
+    /// Depth, 0 where the confidence is below the threshold.
+    pub depth: Vec<f32>,
+    pub confidence: Vec<f32>,
+}
+
+/// Continuous hypothesis index of the best cost in one column: `j*` (the first maximum),
+/// refined by the vertex of the parabola through `C[j*−1..j*+1]` when all three exist
+/// and are strictly concave.
+pub fn best_hypothesis(column: &[f32]) -> (f64, f32) {
+    let mut best = 0;
+    for (j, c) in column.iter().enumerate() {
+        if *c > column[best] {
+            best = j;
+        }
+    }
+    let mut index = best as f64;
+    if best > 0 && best + 1 < column.len() {
+        let (a, b, c) = (column[best - 1] as f64, column[best] as f64, column[best + 1] as f64);
+        let curvature = a - 2.0 * b + c;
+        if curvature < 0.0 {
+            index += 0.5 * (a - c) / curvature;
+        }
+    }
+    (index, column[best])
+}
+
+/// Winner-take-all over volumes `[V, T, h, w]`: depth `exp(log d_min + log(d_max/d_min) ĵ/(T−1))`
+/// and confidence `C[j*]`, with cells below `min_confidence` invalid (depth 0).
+pub fn winner_take_all(
+    volumes: &[f32],
+    views: usize,
+    hypotheses: usize,
+    cells: usize,
+    range: &DepthRange,
+    min_confidence: f32,
+) -> CellDepth {
+    let mut depth = Vec::with_capacity(views * cells);
+    let mut confidence = Vec::with_capacity(views * cells);
+    let mut column = vec![0.0f32; hypotheses];
+    for v in 0..views {
+        for cell in 0..cells {
+            for (j, c) in column.iter_mut().enumerate() {
+                *c = volumes[(v * hypotheses + j) * cells + cell];
+            }
+            let (index, conf) = best_hypothesis(&column);
+            let valid = conf >= min_confidence;
+            depth.push(if valid { range.depth_at(index, hypotheses) as f32 } else { 0.0 });
+            confidence.push(conf);
+        }
+    }
+    CellDepth { depth, confidence }
+}
+
+/// Upsamples low-resolution maps `[V, h, w]` to `[V, H, W]` on pixel centres
+/// (align_corners = false, taps clamped): depth bilinearly in log depth over the valid
+/// taps (weights renormalised), invalid where the nearest tap is invalid; confidence
+/// plainly bilinear.
+pub fn upsample(cells: &CellDepth, views: usize, w: u32, h: u32, width: u32, height: u32) -> CellDepth {
+    let mut depth = Vec::with_capacity(views * (width * height) as usize);
+    let mut confidence = Vec::with_capacity(depth.capacity());
+    let axis = |i: u32, from: u32, to: u32| {
+        let f = (i as f64 + 0.5) * from as f64 / to as f64 - 0.5;
+        let i0 = f.floor();
+        let t = f - i0;
+        let clamp = |k: f64| k.clamp(0.0, from as f64 - 1.0) as usize;
+        (clamp(i0), clamp(i0 + 1.0), t)
+    };
+    for v in 0..views {
+        let base = v * (w * h) as usize;
+        for y in 0..height {
+            let (y0, y1, ty) = axis(y, h, height);
+            for x in 0..width {
+                let (x0, x1, tx) = axis(x, w, width);
+                let taps = [
+                    (y0, x0, (1.0 - tx) * (1.0 - ty)),
+                    (y0, x1, tx * (1.0 - ty)),
+                    (y1, x0, (1.0 - tx) * ty),
+                    (y1, x1, tx * ty),
+                ];
+                let at = |yy: usize, xx: usize| base + yy * w as usize + xx;
+                let nearest = at(if ty < 0.5 { y0 } else { y1 }, if tx < 0.5 { x0 } else { x1 });
+                let (mut log_sum, mut weight, mut conf) = (0.0f64, 0.0f64, 0.0f64);
+                for (yy, xx, wgt) in taps {
+                    let d = cells.depth[at(yy, xx)] as f64;
+                    if d > 0.0 {
+                        log_sum += wgt * d.ln();
+                        weight += wgt;
+                    }
+                    conf += wgt * cells.confidence[at(yy, xx)] as f64;
+                }
+                let valid = cells.depth[nearest] > 0.0;
+                depth.push(if valid { (log_sum / weight).exp() as f32 } else { 0.0 });
+                confidence.push(conf as f32);
+            }
+        }
+    }
+    CellDepth { depth, confidence }
+}

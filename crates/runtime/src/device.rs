@@ -1,0 +1,179 @@
+use crate::tensor::MemoryTracker;
+use crate::GpuError;
+use std::sync::{Arc, Mutex};
+
+/// Which family of kernel variants suits the adapter. CPU rasterisers (lavapipe,
+/// llvmpipe, SwiftShader) run each invocation as SIMD lanes of a CPU thread: workgroup
+/// memory and barriers cost more than they save there, and per-thread register
+/// blocking with vec4 loads wins. Real GPUs want workgroup tiling instead.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum KernelProfile {
+    Cpu,
+    Gpu,
+}
+
+impl KernelProfile {
+    pub fn for_adapter(info: &wgpu::AdapterInfo) -> Self {
+        match info.device_type {
+            wgpu::DeviceType::Cpu => KernelProfile::Cpu,
+            _ => KernelProfile::Gpu,
+        }
+    }
+}
+
+/// What the engine runs on, for reports.
+#[derive(Debug, Clone)]
+pub struct AdapterReport {
+    pub name: String,
+    pub backend: String,
+    pub device_type: String,
+    pub driver: String,
+    pub profile: KernelProfile,
+    pub max_storage_binding: u64,
+    pub max_buffer_size: u64,
+    pub max_workgroups_per_dimension: u32,
+}
+
+impl std::fmt::Display for AdapterReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} ({}, {}, driver {}); kernels: {:?}; max storage binding {} MiB, max buffer {} MiB",
+            self.name,
+            self.backend,
+            self.device_type,
+            self.driver,
+            self.profile,
+            self.max_storage_binding >> 20,
+            self.max_buffer_size >> 20
+        )
+    }
+}
+
+/// A wgpu device and queue with the bookkeeping the engine needs.
+pub struct Gpu {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub report: AdapterReport,
+    pub(crate) memory: Arc<MemoryTracker>,
+    errors: Arc<Mutex<Vec<String>>>,
+    lost: Arc<Mutex<Option<String>>>,
+}
+
+impl Gpu {
+    /// Creates our own device on the best adapter available: a real GPU if there is
+    /// one, else a CPU rasteriser such as lavapipe. `S2SMVS_ADAPTER=cpu` forces the
+    /// latter (the CI configuration on a machine that has both).
+    pub fn new() -> Result<Gpu, GpuError> {
+        pollster::block_on(Self::new_async())
+    }
+
+    async fn new_async() -> Result<Gpu, GpuError> {
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let adapters = instance.enumerate_adapters(wgpu::Backends::all()).await;
+        let force_cpu = std::env::var("S2SMVS_ADAPTER").map(|v| v == "cpu").unwrap_or(false);
+        let rank = |a: &wgpu::Adapter| match a.get_info().device_type {
+            wgpu::DeviceType::DiscreteGpu => 0,
+            wgpu::DeviceType::IntegratedGpu => 1,
+            wgpu::DeviceType::VirtualGpu | wgpu::DeviceType::Other => 2,
+            wgpu::DeviceType::Cpu => 3,
+        };
+        let adapter = adapters
+            .into_iter()
+            .filter(|a| !force_cpu || a.get_info().device_type == wgpu::DeviceType::Cpu)
+            .min_by_key(rank)
+            .ok_or_else(|| {
+                GpuError::NoAdapter(if force_cpu {
+                    "S2SMVS_ADAPTER=cpu".into()
+                } else {
+                    "none enumerated".into()
+                })
+            })?;
+        // Ask for everything the adapter offers: the defaults cap storage bindings at
+        // 128 MiB and buffers at 256 MiB, well below what real GPUs allow.
+        let limits = adapter.limits();
+        let (device, queue) = adapter
+            .request_device(&wgpu::DeviceDescriptor {
+                label: Some("s2s-mvs"),
+                required_features: wgpu::Features::empty(),
+                required_limits: limits,
+                experimental_features: wgpu::ExperimentalFeatures::disabled(),
+                memory_hints: wgpu::MemoryHints::Performance,
+                trace: wgpu::Trace::Off,
+            })
+            .await
+            .map_err(|e| GpuError::DeviceRequest(e.to_string()))?;
+        Ok(Self::from_device(device, queue, &adapter.get_info()))
+    }
+
+    /// Wraps an application's own device and queue; `info` describes its adapter (it
+    /// picks the kernel variants). The engine installs no global handlers beyond an
+    /// uncaptured-error hook that records errors instead of panicking.
+    pub fn from_device(device: wgpu::Device, queue: wgpu::Queue, info: &wgpu::AdapterInfo) -> Gpu {
+        let limits = device.limits();
+        let report = AdapterReport {
+            name: info.name.clone(),
+            backend: format!("{:?}", info.backend),
+            device_type: format!("{:?}", info.device_type),
+            driver: format!("{} {}", info.driver, info.driver_info).trim().to_string(),
+            profile: KernelProfile::for_adapter(info),
+            max_storage_binding: limits.max_storage_buffer_binding_size as u64,
+            max_buffer_size: limits.max_buffer_size,
+            max_workgroups_per_dimension: limits.max_compute_workgroups_per_dimension,
+        };
+        let errors = Arc::new(Mutex::new(Vec::new()));
+        let sink = errors.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            sink.lock().unwrap_or_else(|p| p.into_inner()).push(e.to_string());
+        }));
+        let lost = Arc::new(Mutex::new(None));
+        let flag = lost.clone();
+        device.set_device_lost_callback(move |reason, message| {
+            *flag.lock().unwrap_or_else(|p| p.into_inner()) = Some(format!("{reason:?}: {message}"));
+        });
+        Gpu { device, queue, report, memory: Arc::new(MemoryTracker::default()), errors, lost }
+    }
+
+    pub fn profile(&self) -> KernelProfile {
+        self.report.profile
+    }
+
+    /// Runs `f` (resource creation, encoding, submission) inside validation and
+    /// out-of-memory error scopes and turns what they catch into typed errors.
+    pub fn checked<R>(&self, stage: &str, f: impl FnOnce() -> R) -> Result<R, GpuError> {
+        self.check_lost()?;
+        let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let result = f();
+        let validation = pollster::block_on(validation.pop());
+        let oom = pollster::block_on(oom.pop());
+        if let Some(e) = oom {
+            let _ = e;
+            return Err(GpuError::OutOfMemory { stage: stage.to_string() });
+        }
+        if let Some(e) = validation {
+            return Err(GpuError::Validation { stage: stage.to_string(), message: e.to_string() });
+        }
+        if let Some(message) = self.errors.lock().unwrap_or_else(|p| p.into_inner()).pop() {
+            return Err(GpuError::Validation { stage: stage.to_string(), message });
+        }
+        self.check_lost()?;
+        Ok(result)
+    }
+
+    fn check_lost(&self) -> Result<(), GpuError> {
+        match self.lost.lock().unwrap_or_else(|p| p.into_inner()).clone() {
+            Some(m) => Err(GpuError::DeviceLost(m)),
+            None => Ok(()),
+        }
+    }
+
+    /// Blocks until all submitted work has finished.
+    pub fn wait(&self) -> Result<(), GpuError> {
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map(|_| ())
+            .map_err(|e| GpuError::DeviceLost(e.to_string()))?;
+        self.check_lost()
+    }
+}

@@ -1,0 +1,201 @@
+use crate::{Gpu, GpuError};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use wgpu::util::DeviceExt;
+
+/// Bytes of live tensors and the most there ever were at once (since the last reset):
+/// the engine's own account of the GPU memory it holds.
+#[derive(Debug, Default)]
+pub(crate) struct MemoryTracker {
+    current: AtomicU64,
+    peak: AtomicU64,
+}
+
+impl MemoryTracker {
+    fn allocate(&self, bytes: u64) {
+        let now = self.current.fetch_add(bytes, Ordering::Relaxed) + bytes;
+        self.peak.fetch_max(now, Ordering::Relaxed);
+    }
+
+    fn release(&self, bytes: u64) {
+        self.current.fetch_sub(bytes, Ordering::Relaxed);
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MemoryStats {
+    pub current: u64,
+    pub peak: u64,
+}
+
+/// A named storage buffer that fits in one binding.
+pub struct Tensor {
+    pub buffer: wgpu::Buffer,
+    pub bytes: u64,
+    pub name: String,
+    tracker: Arc<MemoryTracker>,
+}
+
+impl Drop for Tensor {
+    fn drop(&mut self) {
+        self.tracker.release(self.bytes);
+    }
+}
+
+impl Tensor {
+    pub fn binding(&self) -> wgpu::BindingResource<'_> {
+        self.buffer.as_entire_binding()
+    }
+}
+
+/// A tensor split along its outermost axis into pages that each fit one binding, for
+/// data (such as all views' feature maps) that can exceed the adapter's limit while
+/// every kernel still needs all of it at once.
+pub struct PagedTensor {
+    pub pages: Vec<Tensor>,
+    /// Items of the outer axis (views) per page; the last page may hold fewer.
+    pub items_per_page: usize,
+}
+
+const STORAGE: wgpu::BufferUsages =
+    wgpu::BufferUsages::STORAGE.union(wgpu::BufferUsages::COPY_SRC).union(wgpu::BufferUsages::COPY_DST);
+
+impl Gpu {
+    fn check_size(&self, name: &str, bytes: u64) -> Result<(), GpuError> {
+        let limit = self.report.max_storage_binding.min(self.report.max_buffer_size);
+        if bytes > limit {
+            return Err(GpuError::TensorTooLarge { name: name.to_string(), bytes, limit });
+        }
+        Ok(())
+    }
+
+    fn track(&self, name: &str, buffer: wgpu::Buffer, bytes: u64) -> Tensor {
+        self.memory.allocate(bytes);
+        Tensor { buffer, bytes, name: name.to_string(), tracker: self.memory.clone() }
+    }
+
+    /// A zero-initialised storage tensor of `bytes` (rounded up to 4; at least 4).
+    pub fn zeros(&self, name: &str, bytes: u64) -> Result<Tensor, GpuError> {
+        let bytes = bytes.max(4).div_ceil(4) * 4;
+        self.check_size(name, bytes)?;
+        let buffer = self.checked(name, || {
+            self.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(name),
+                size: bytes,
+                usage: STORAGE,
+                mapped_at_creation: false,
+            })
+        })?;
+        Ok(self.track(name, buffer, bytes))
+    }
+
+    /// A storage tensor holding `data`.
+    pub fn upload<T: bytemuck::Pod>(&self, name: &str, data: &[T]) -> Result<Tensor, GpuError> {
+        let bytes: &[u8] = bytemuck::cast_slice(data);
+        if bytes.is_empty() {
+            return self.zeros(name, 4);
+        }
+        self.check_size(name, bytes.len() as u64)?;
+        let buffer = self.checked(name, || {
+            self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some(name),
+                contents: bytes,
+                usage: STORAGE,
+            })
+        })?;
+        Ok(self.track(name, buffer, bytes.len() as u64))
+    }
+
+    /// Uploads `data` (`items` equal parts along the outer axis) as pages of whole items
+    /// that each fit one binding.
+    pub fn upload_paged<T: bytemuck::Pod>(
+        &self,
+        name: &str,
+        data: &[T],
+        items: usize,
+        max_pages: usize,
+    ) -> Result<PagedTensor, GpuError> {
+        let item_bytes = (std::mem::size_of_val(data) / items.max(1)) as u64;
+        let per_page = self.items_per_binding(item_bytes).min(items.max(1));
+        if per_page == 0 || items.div_ceil(per_page) > max_pages {
+            let limit = self.report.max_storage_binding * max_pages as u64;
+            return Err(GpuError::TensorTooLarge {
+                name: name.to_string(),
+                bytes: item_bytes * items as u64,
+                limit,
+            });
+        }
+        let per_item = data.len() / items.max(1);
+        let pages = data
+            .chunks(per_item * per_page)
+            .enumerate()
+            .map(|(i, chunk)| self.upload(&format!("{name}[page {i}]"), chunk))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(PagedTensor { pages, items_per_page: per_page })
+    }
+
+    /// How many items of `item_bytes` fit in one binding.
+    pub fn items_per_binding(&self, item_bytes: u64) -> usize {
+        let limit = self.report.max_storage_binding.min(self.report.max_buffer_size);
+        (limit / item_bytes.max(1)) as usize
+    }
+
+    /// A uniform buffer holding `value` (not counted: a few bytes each).
+    pub fn uniform<T: bytemuck::Pod>(&self, name: &str, value: &T) -> wgpu::Buffer {
+        self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some(name),
+            contents: bytemuck::bytes_of(value),
+            usage: wgpu::BufferUsages::UNIFORM,
+        })
+    }
+
+    /// Copies a tensor back to the host (waits for all submitted work).
+    pub fn read<T: bytemuck::Pod>(&self, tensor: &Tensor) -> Result<Vec<T>, GpuError> {
+        self.read_range(tensor, 0, tensor.bytes)
+    }
+
+    /// Copies `bytes` bytes from `offset` of a tensor back to the host.
+    pub fn read_range<T: bytemuck::Pod>(
+        &self,
+        tensor: &Tensor,
+        offset: u64,
+        bytes: u64,
+    ) -> Result<Vec<T>, GpuError> {
+        let fail = |message: String| GpuError::Readback { name: tensor.name.clone(), message };
+        let staging = self.checked(&tensor.name, || {
+            let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("readback"),
+                size: bytes,
+                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            });
+            let mut encoder = self.device.create_command_encoder(&Default::default());
+            encoder.copy_buffer_to_buffer(&tensor.buffer, offset, &staging, 0, bytes);
+            self.queue.submit([encoder.finish()]);
+            staging
+        })?;
+        let (sender, receiver) = std::sync::mpsc::channel();
+        staging.map_async(wgpu::MapMode::Read, .., move |r| {
+            let _ = sender.send(r);
+        });
+        self.wait()?;
+        receiver.recv().map_err(|e| fail(e.to_string()))?.map_err(|e| fail(e.to_string()))?;
+        let view = staging.get_mapped_range(..).map_err(|e| fail(e.to_string()))?;
+        let out = bytemuck::cast_slice::<u8, T>(&view).to_vec();
+        drop(view);
+        staging.unmap();
+        Ok(out)
+    }
+
+    pub fn memory(&self) -> MemoryStats {
+        MemoryStats {
+            current: self.memory.current.load(Ordering::Relaxed),
+            peak: self.memory.peak.load(Ordering::Relaxed),
+        }
+    }
+
+    /// Starts a new peak measurement from what is allocated now.
+    pub fn reset_peak_memory(&self) {
+        self.memory.peak.store(self.memory.current.load(Ordering::Relaxed), Ordering::Relaxed);
+    }
+}
