@@ -3,14 +3,24 @@
 // winner_take_all:    per cell of volumes [V, T, h, w]: j* = first argmax over T, refined
 //                     by the vertex of the parabola through C[j*-1..j*+1] when strictly
 //                     concave; depth = exp(log d_min + log_span * j / (T-1)), confidence
-//                     C[j*]; depth 0 where confidence < min_confidence.
+//                     C[j*]; depth 0 where confidence < min_confidence. For a sweep
+//                     around a prior (sweep_step > 0) the range is per cell:
+//                     log d_min = log prior - sweep_step (T-1)/2, log_span = sweep_step (T-1),
+//                     and depth is 0 where the prior is. The volumes hold views
+//                     first_view .. first_view + V - 1; the cell maps hold all views.
 //                     One thread per (view, cell).
 // upsample_log_depth: [V, h, w] -> [V, H, W] at pixel centres (align_corners = false,
 //                     taps clamped): depth bilinear in log depth over the valid taps,
 //                     invalid where the nearest tap is; confidence plainly bilinear.
 //                     One thread per (view, full-size pixel).
+// consistency_filter: keeps a pixel of depth [V,H,W] when at least min_views other views
+//                     confirm it: its point lands in view j on a pixel whose own point,
+//                     brought back, is within max_reprojection px and max_relative_depth
+//                     of the original; writes filtered [V,H,W]. One thread per pixel.
 // Bindings: 0 params, 1 volumes, 2 cell depth (rw), 3 cell confidence (rw),
-//           4 depth [V,H,W] (rw), 5 confidence [V,H,W] (rw). Each entry uses its own.
+//           4 depth [V,H,W] (rw), 5 confidence [V,H,W] (rw), 6 prior depth [all V, h, w],
+//           7 cameras [V], 8 filtered depth [V,H,W] (rw), 9 consistency (uniform).
+//           Each entry uses its own.
 // Dispatch: ceil(threads / 64) workgroups, folded.
 
 struct Params {
@@ -23,9 +33,9 @@ struct Params {
     min_confidence: f32,
     log_min_depth: f32,
     log_span: f32,
+    first_view: u32,
+    sweep_step: f32,
     _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
@@ -34,6 +44,18 @@ struct Params {
 @group(0) @binding(3) var<storage, read_write> cell_confidence: array<f32>;
 @group(0) @binding(4) var<storage, read_write> depth: array<f32>;
 @group(0) @binding(5) var<storage, read_write> confidence: array<f32>;
+@group(0) @binding(6) var<storage, read> prior: array<f32>;
+@group(0) @binding(7) var<storage, read> cameras: array<Camera>;
+@group(0) @binding(8) var<storage, read_write> filtered: array<f32>;
+
+struct Consistency {
+    min_views: u32,
+    max_reprojection: f32,
+    max_relative_depth: f32,
+    _pad: u32,
+}
+
+@group(0) @binding(9) var<uniform> consistency: Consistency;
 
 @compute @workgroup_size(WORKGROUP)
 fn winner_take_all(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
@@ -65,8 +87,18 @@ fn winner_take_all(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
         }
     }
     let t = index / f32(max(params.hypotheses, 2u) - 1u);
-    cell_depth[i] = select(0.0, exp(params.log_min_depth + params.log_span * t), best_cost >= params.min_confidence);
-    cell_confidence[i] = best_cost;
+    let out = params.first_view * cells + i;
+    var log_min_depth = params.log_min_depth;
+    var log_span = params.log_span;
+    var valid = best_cost >= params.min_confidence;
+    if (params.sweep_step > 0.0) {
+        let p = prior[out];
+        valid = valid && p > 0.0;
+        log_span = params.sweep_step * f32(params.hypotheses - 1u);
+        log_min_depth = log(max(p, 1e-30)) - 0.5 * log_span;
+    }
+    cell_depth[out] = select(0.0, exp(log_min_depth + log_span * t), valid);
+    cell_confidence[out] = best_cost;
 }
 
 struct Taps {
@@ -112,4 +144,57 @@ fn upsample_log_depth(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     let nearest = index[select(0u, 1u, tx.t >= 0.5) + select(0u, 2u, ty.t >= 0.5)];
     depth[i] = select(0.0, exp(log_sum / valid_weight), cell_depth[nearest] > 0.0);
     confidence[i] = conf;
+}
+
+@compute @workgroup_size(WORKGROUP)
+fn consistency_filter(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
+                      @builtin(num_workgroups) groups: vec3<u32>) {
+    let i = thread_index(wid, lid, groups);
+    let w = params.full_width;
+    let h = params.full_height;
+    let pixels = w * h;
+    let view = i / pixels;
+    if (view >= params.views) {
+        return;
+    }
+    let d = depth[i];
+    if (d <= 0.0) {
+        filtered[i] = 0.0;
+        return;
+    }
+    let p = i - view * pixels;
+    let cam = cameras[view];
+    let pixel = vec2<f32>(f32(p % w) + 0.5, f32(p / w) + 0.5);
+    let point = cam.centre.xyz + d * camera_ray(cam, pixel);
+    var agreeing = 0u;
+    for (var j = 0u; j < params.views; j++) {
+        if (j == view) {
+            continue;
+        }
+        let other = cameras[j];
+        let x = other.rotation * point + other.translation.xyz;
+        if (x.z <= 0.0) {
+            continue;
+        }
+        let q = other.intrinsics.xy * x.xy / x.z + other.intrinsics.zw;
+        if (any(q < vec2<f32>(0.0)) || q.x >= f32(w) || q.y >= f32(h)) {
+            continue;
+        }
+        let qi = vec2<u32>(q);
+        let dj = depth[j * pixels + qi.y * w + qi.x];
+        if (dj <= 0.0) {
+            continue;
+        }
+        let back_world = other.centre.xyz + dj * camera_ray(other, vec2<f32>(qi) + 0.5);
+        let back = cam.rotation * back_world + cam.translation.xyz;
+        if (back.z <= 0.0) {
+            continue;
+        }
+        let reprojected = cam.intrinsics.xy * back.xy / back.z + cam.intrinsics.zw;
+        if (length(reprojected - pixel) <= consistency.max_reprojection
+            && abs(back.z - d) / d <= consistency.max_relative_depth) {
+            agreeing += 1u;
+        }
+    }
+    filtered[i] = select(0.0, d, agreeing >= consistency.min_views);
 }

@@ -5,6 +5,11 @@
 //                              p = (u z, v z, z); output [G_z, G_v, G_u].
 // sequence_to_one_cost_volume: the conventional per-view volumes, p = c_r + d_j * ray
 //                              of each cell of each reference view r; output [V, T, h, w].
+// refine_cost_volume:          a per-view sweep around a prior depth map [V, h, w]:
+//                              d_j = prior * exp(step * (j - (T-1)/2)); cost 0 where the
+//                              prior is 0 (invalid); output [V, T, h, w].
+// The per-view entries cover views first_view .. first_view + V - 1 (chunks that fit a
+// binding) and write their output from index 0.
 //
 // cost(p): every view v with x = R_v p + t_v, x_z > 0 and its pixel inside [0,W]x[0,H]
 // contributes F_v sampled bilinearly at (x_img * w/W - 0.5, y_img * h/H - 0.5), taps
@@ -12,7 +17,8 @@
 // 0 when n < 2. One pass over the views, the 64-channel sum held in 16 vec4 registers.
 // Features are pixel-major [V,h,w,64] as vec4, split over up to four bindings ("pages")
 // of views_per_page views each so all views stay bound when they exceed one binding.
-// Bindings: 0 params, 1 cameras [V], 2 depths [T], 3..6 feature pages, 7 costs (rw).
+// Bindings: 0 params, 1 cameras [V], 2 depths [T], 3..6 feature pages, 7 costs (rw),
+//           8 prior depth [all V, h, w] (refine only).
 // Dispatch: one thread per output value, ceil(count / 64) workgroups, folded.
 
 struct Params {
@@ -23,6 +29,10 @@ struct Params {
     grid: vec4<u32>,     // G_u, G_v, G_z (global) or w, h, T (sequence-to-one), count
     box_lo: vec4<f32>,   // u, v, log z of the frustum box's low corner
     cell: vec4<f32>,     // cell size along u, v, log z
+    first_view: u32,
+    sweep_step: f32,     // log-depth step of refine_cost_volume
+    _pad0: u32,
+    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
@@ -33,6 +43,7 @@ struct Params {
 @group(0) @binding(5) var<storage, read> page2: array<vec4<f32>>;
 @group(0) @binding(6) var<storage, read> page3: array<vec4<f32>>;
 @group(0) @binding(7) var<storage, read_write> costs: array<f32>;
+@group(0) @binding(8) var<storage, read> prior: array<f32>;
 
 const VEC4S: u32 = 16u;
 
@@ -112,6 +123,27 @@ fn global_cost_volume(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     costs[i] = cost(vec3<f32>(q.xy * z, z));
 }
 
+struct RaySample {
+    view: u32,
+    j: u32,
+    centre: vec3<f32>,
+    ray: vec3<f32>,
+}
+
+// Decodes output index i of a [V, T, h, w] per-view volume into its view, hypothesis
+// and the ray through its cell.
+fn ray_sample(i: u32) -> RaySample {
+    let cells = params.grid.x * params.grid.y;
+    let column = i / cells;
+    let cell = i - column * cells;
+    let local_view = column / params.grid.z;
+    let cam = cameras[params.first_view + local_view];
+    let centre = vec2<f32>(cell_centre(cell % params.grid.x, params.grid.x, cam.size.x),
+                           cell_centre(cell / params.grid.x, params.grid.y, cam.size.y));
+    return RaySample(params.first_view + local_view, column - local_view * params.grid.z, cam.centre.xyz,
+                     camera_ray(cam, centre));
+}
+
 @compute @workgroup_size(WORKGROUP)
 fn sequence_to_one_cost_volume(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
                                @builtin(num_workgroups) groups: vec3<u32>) {
@@ -119,13 +151,24 @@ fn sequence_to_one_cost_volume(@builtin(workgroup_id) wid: vec3<u32>, @builtin(l
     if (i >= params.grid.w) {
         return;
     }
+    let s = ray_sample(i);
+    costs[i] = cost(s.centre + depths[s.j] * s.ray);
+}
+
+@compute @workgroup_size(WORKGROUP)
+fn refine_cost_volume(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
+                      @builtin(num_workgroups) groups: vec3<u32>) {
+    let i = thread_index(wid, lid, groups);
+    if (i >= params.grid.w) {
+        return;
+    }
+    let s = ray_sample(i);
     let cells = params.grid.x * params.grid.y;
-    let column = i / cells;
-    let cell = i - column * cells;
-    let view = column / params.grid.z;
-    let j = column - view * params.grid.z;
-    let cam = cameras[view];
-    let centre = vec2<f32>(cell_centre(cell % params.grid.x, params.grid.x, cam.size.x),
-                           cell_centre(cell / params.grid.x, params.grid.y, cam.size.y));
-    costs[i] = cost(cam.centre.xyz + depths[j] * camera_ray(cam, centre));
+    let prior_depth = prior[s.view * cells + i % cells];
+    if (prior_depth <= 0.0) {
+        costs[i] = 0.0;
+        return;
+    }
+    let d = prior_depth * exp(params.sweep_step * (f32(s.j) - 0.5 * f32(params.grid.z - 1u)));
+    costs[i] = cost(s.centre + d * s.ray);
 }

@@ -7,7 +7,8 @@
 // continuous index (q - lo) / cell - 0.5, taps clamped (grid_sample, align_corners =
 // false, border padding). One thread per (view, cell) walks all hypotheses, so the ray
 // is computed once.
-// Bindings: 0 params, 1 cameras [V], 2 depths [T], 3 global [G_z, G_v, G_u],
+// Views first_view .. first_view + V - 1 are sampled (chunks that fit a binding).
+// Bindings: 0 params, 1 cameras [all V], 2 depths [T], 3 global [G_z, G_v, G_u],
 //           4 volumes [V, T, h, w] (rw).
 // Dispatch: ceil(V*h*w / 64) workgroups, folded.
 
@@ -16,7 +17,7 @@ struct Params {
     width: u32,
     height: u32,
     hypotheses: u32,
-    grid: vec4<u32>,    // G_u, G_v, G_z
+    grid: vec4<u32>,    // G_u, G_v, G_z, first view
     box_lo: vec4<f32>,  // u, v, log z; w = face tolerance in cells
     box_hi: vec4<f32>,
     cell: vec4<f32>,
@@ -64,7 +65,7 @@ fn view_volumes(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
         return;
     }
     let cell = i - view * cells;
-    let cam = cameras[view];
+    let cam = cameras[params.grid.w + view];
     let centre = vec2<f32>(cell_centre(cell % params.width, params.width, cam.size.x),
                            cell_centre(cell / params.width, params.height, cam.size.y));
     let ray = camera_ray(cam, centre);

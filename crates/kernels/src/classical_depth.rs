@@ -17,7 +17,11 @@ pub struct ClassicalParams {
     pub min_confidence: f32,
     pub log_min_depth: f32,
     pub log_span: f32,
-    pub _pad: [u32; 3],
+    /// First view of the volumes bound (the cell maps hold all views).
+    pub first_view: u32,
+    /// Log-depth step of a sweep around a prior; 0 for the global range.
+    pub sweep_step: f32,
+    pub _pad: u32,
 }
 
 impl ClassicalParams {
@@ -40,8 +44,15 @@ impl ClassicalParams {
             min_confidence,
             log_min_depth: range.min.ln() as f32,
             log_span: range.log_span() as f32,
-            _pad: [0; 3],
+            first_view: 0,
+            sweep_step: 0.0,
+            _pad: 0,
         }
+    }
+
+    /// The same for the volumes of views `first_view ..` only.
+    pub fn for_views(&self, first_view: u32, views: u32) -> Self {
+        ClassicalParams { first_view, views, ..*self }
     }
 
     pub fn cells(&self) -> u64 {
@@ -53,23 +64,36 @@ impl ClassicalParams {
     }
 }
 
+/// Thresholds of the consistency filter, as the shader's `Consistency` uniform.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct ConsistencyParams {
+    pub min_views: u32,
+    pub max_reprojection: f32,
+    pub max_relative_depth: f32,
+    pub _pad: u32,
+}
+
 pub struct ClassicalDepth {
     shader: Shader,
 }
 
 impl ClassicalDepth {
     pub fn new(gpu: &Gpu) -> Result<Self, GpuError> {
-        let entries = ["winner_take_all", "upsample_log_depth"];
+        let entries = ["winner_take_all", "upsample_log_depth", "consistency_filter"];
         Ok(ClassicalDepth { shader: Shader::new(gpu, "classical_depth.wgsl", &entries)? })
     }
 
-    /// Cell depth and confidence `[V, h, w]` from volumes `[V, T, h, w]`.
+    /// Cell depth and confidence `[all V, h, w]` from volumes `[V, T, h, w]` of views
+    /// `p.first_view ..`; `prior` (cell depth of all views) is read when `p.sweep_step > 0`.
+    #[allow(clippy::too_many_arguments)]
     pub fn winner_take_all(
         &self,
         gpu: &Gpu,
         pass: &mut wgpu::ComputePass<'_>,
         p: &ClassicalParams,
         volumes: &Tensor,
+        prior: &Tensor,
         cell_depth: &Tensor,
         cell_confidence: &Tensor,
     ) {
@@ -79,6 +103,7 @@ impl ClassicalDepth {
             (1, volumes.binding()),
             (2, cell_depth.binding()),
             (3, cell_confidence.binding()),
+            (6, prior.binding()),
         ];
         self.shader.dispatch(gpu, pass, "winner_take_all", &bindings, p.cells());
     }
@@ -103,6 +128,30 @@ impl ClassicalDepth {
             (5, confidence.binding()),
         ];
         self.shader.dispatch(gpu, pass, "upsample_log_depth", &bindings, p.pixels());
+    }
+
+    /// `filtered` `[V, H, W]`: `depth` where at least `c.min_views` other views confirm it.
+    #[allow(clippy::too_many_arguments)]
+    pub fn consistency_filter(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        p: &ClassicalParams,
+        c: &ConsistencyParams,
+        cameras: &Tensor,
+        depth: &Tensor,
+        filtered: &Tensor,
+    ) {
+        let params = gpu.uniform("consistency_filter", p);
+        let consistency = gpu.uniform("consistency", c);
+        let bindings = [
+            (0, params.as_entire_binding()),
+            (4, depth.binding()),
+            (7, cameras.binding()),
+            (8, filtered.binding()),
+            (9, consistency.as_entire_binding()),
+        ];
+        self.shader.dispatch(gpu, pass, "consistency_filter", &bindings, p.pixels());
     }
 }
 
@@ -151,10 +200,11 @@ mod tests {
         let depth = gpu.zeros("depth", 4 * p.pixels()).unwrap();
         let confidence = gpu.zeros("confidence", 4 * p.pixels()).unwrap();
         run(gpu, |pass| {
-            kernel.winner_take_all(gpu, pass, &p, &volumes, &cell_depth, &cell_confidence);
+            kernel.winner_take_all(gpu, pass, &p, &volumes, &volumes, &cell_depth, &cell_confidence);
             kernel.upsample(gpu, pass, &p, &cell_depth, &cell_confidence, &depth, &confidence);
         });
-        let expected = reference::winner_take_all(&input, views, t, cells, &range, 0.15);
+        let expected =
+            reference::winner_take_all(&input, views, t, cells, reference::Hypotheses::Range(&range), 0.15);
         let got_depth = gpu.read::<f32>(&cell_depth).unwrap();
         // The argmax sees identical f32 inputs, so the winner is the same; the
         // parabola vertex and exp are f32 vs f64: relative 1e-5 of the depth.
@@ -170,5 +220,99 @@ mod tests {
         let up = reference::upsample(&expected, views, w, h, full_w, full_h);
         assert_close("depth", &gpu.read::<f32>(&depth).unwrap(), &up.depth, 0.0, 2e-5);
         assert_close("confidence", &gpu.read::<f32>(&confidence).unwrap(), &up.confidence, 1e-6, 1e-5);
+    }
+}
+
+#[cfg(test)]
+mod sweep_and_consistency_tests {
+    use super::*;
+    use crate::ray_map::upload_cameras;
+    use crate::test_scenes::{self, assert_close, run};
+    use s2smvs_reference::classical as reference;
+
+    #[test]
+    fn winner_take_all_around_a_prior_matches_the_reference() {
+        let gpu = test_scenes::gpu();
+        let kernel = ClassicalDepth::new(gpu).unwrap();
+        let (views, t, w, h) = (2usize, 9usize, 21u32, 11u32);
+        let cells = (w * h) as usize;
+        let input: Vec<f32> = (0..views * t * cells).map(|i| ((i * 7919) % 113) as f32 / 113.0).collect();
+        let prior: Vec<f32> =
+            (0..views * cells).map(|i| if i % 5 == 0 { 0.0 } else { 1.0 + i as f32 * 0.01 }).collect();
+        let step = 0.01;
+        let range = s2smvs_geometry::DepthRange::new(1.0, 2.0).unwrap();
+        let all = ClassicalParams {
+            sweep_step: step,
+            ..ClassicalParams::new(2, t as u32, (w, h), (w, h), &range, 0.3)
+        };
+        let volumes = gpu.upload("volumes", &input[cells * t..]).unwrap();
+        let prior_gpu = gpu.upload("prior", &prior).unwrap();
+        let cell_depth = gpu.zeros("cell depth", 4 * all.cells()).unwrap();
+        let cell_confidence = gpu.zeros("cell confidence", 4 * all.cells()).unwrap();
+        let first = gpu.upload("volumes", &input[..cells * t]).unwrap();
+        // The volumes of view 1 alone, then of view 0, as separate chunks.
+        run(gpu, |pass| {
+            let p1 = all.for_views(1, 1);
+            kernel.winner_take_all(gpu, pass, &p1, &volumes, &prior_gpu, &cell_depth, &cell_confidence);
+            let p0 = all.for_views(0, 1);
+            kernel.winner_take_all(gpu, pass, &p0, &first, &prior_gpu, &cell_depth, &cell_confidence);
+        });
+        let placement = reference::Hypotheses::Sweep { prior: &prior, step: step as f64 };
+        let expected = reference::winner_take_all(&input, views, t, cells, placement, 0.3);
+        assert_close("sweep depth", &gpu.read::<f32>(&cell_depth).unwrap(), &expected.depth, 0.0, 1e-5);
+        assert!(expected.depth.iter().filter(|d| **d > 0.0).count() > cells / 2);
+    }
+
+    #[test]
+    fn consistency_filter_matches_the_reference() {
+        let gpu = test_scenes::gpu();
+        let kernel = ClassicalDepth::new(gpu).unwrap();
+        let (w, h) = (45u32, 31u32);
+        let cams = test_scenes::diverse_cameras(4, w, h);
+        // Depth maps of one plane z = 5 (view-0 frame), analytically, with corrupted
+        // pixels: those must go, the rest must mostly stay.
+        let mut depth = Vec::new();
+        for cam in &cams {
+            for y in 0..h {
+                for x in 0..w {
+                    let ray = cam.ray(glam::DVec2::new(x as f64 + 0.5, y as f64 + 0.5));
+                    let t = (5.0 - cam.centre().z) / ray.z;
+                    let p = cam.centre() + t * ray;
+                    let z = cam.world_to_camera(p).z;
+                    depth.push(if t > 0.0 && z > 0.0 { z as f32 } else { 0.0 });
+                }
+            }
+        }
+        for i in (0..depth.len()).step_by(11) {
+            depth[i] *= 1.2;
+        }
+        let check = reference::Consistency { min_views: 1, max_reprojection: 1.0, max_relative_depth: 0.01 };
+        let (expected, near) = reference::consistency_filter(&cams, &depth, &check);
+        let range = s2smvs_geometry::DepthRange::new(1.0, 2.0).unwrap();
+        let p = ClassicalParams::new(4, 1, (w, h), (w, h), &range, 0.0);
+        let c = ConsistencyParams { min_views: 1, max_reprojection: 1.0, max_relative_depth: 0.01, _pad: 0 };
+        let cameras = upload_cameras(gpu, &cams).unwrap();
+        let depth_gpu = gpu.upload("depth", &depth).unwrap();
+        let filtered = gpu.zeros("filtered", 4 * depth.len() as u64).unwrap();
+        run(gpu, |pass| kernel.consistency_filter(gpu, pass, &p, &c, &cameras, &depth_gpu, &filtered));
+        let got = gpu.read::<f32>(&filtered).unwrap();
+        // Pixels whose decision sat on a threshold or pixel edge within rounding are
+        // skipped; the rest must be identical (the filter only keeps or zeroes).
+        let mut compared = 0;
+        for i in 0..got.len() {
+            if !near[i] {
+                assert_eq!(got[i], expected[i], "pixel {i}: depth {}", depth[i]);
+                compared += 1;
+            }
+        }
+        assert!(compared * 10 >= got.len() * 9, "compared only {compared} of {}", got.len());
+        let kept = expected.iter().filter(|d| **d > 0.0).count();
+        let dropped_corrupt =
+            (0..depth.len()).step_by(11).filter(|i| depth[*i] > 0.0 && expected[*i] == 0.0).count();
+        assert!(kept > depth.len() / 4, "the consistent plane is kept ({kept})");
+        assert!(
+            dropped_corrupt * 10 >= (depth.len() / 11) * 8,
+            "corrupted depths are dropped ({dropped_corrupt})"
+        );
     }
 }

@@ -19,6 +19,9 @@ pub struct CostParams {
     pub grid: [u32; 4],
     pub box_lo: [f32; 4],
     pub cell: [f32; 4],
+    pub first_view: u32,
+    pub sweep_step: f32,
+    pub _pad: [u32; 2],
 }
 
 /// Matching features on the GPU: pixel-major `[V, h, w, 64]`, paged by views.
@@ -39,6 +42,9 @@ impl GpuFeatures {
             grid,
             box_lo: [0.0; 4],
             cell: [0.0; 4],
+            first_view: 0,
+            sweep_step: 0.0,
+            _pad: [0; 2],
         }
     }
 
@@ -54,7 +60,7 @@ pub struct MultiViewCost {
 
 impl MultiViewCost {
     pub fn new(gpu: &Gpu) -> Result<Self, GpuError> {
-        let entries = ["global_cost_volume", "sequence_to_one_cost_volume"];
+        let entries = ["global_cost_volume", "sequence_to_one_cost_volume", "refine_cost_volume"];
         Ok(MultiViewCost { shader: Shader::new(gpu, "global_cost_volume.wgsl", &entries)? })
     }
 
@@ -81,23 +87,24 @@ impl MultiViewCost {
         self.shader.dispatch(gpu, pass, "global_cost_volume", &bindings, count as u64);
     }
 
-    /// Sequence-to-one volumes `[V, T, h, w]`: every view as the reference, its
-    /// `width x height` cell grid swept through `depths` `[T]`.
+    /// Sequence-to-one volumes `[views.len(), T, h, w]`: each view of `views` as the
+    /// reference, its `cells` (w, h) grid swept through `depths` `[T]`.
     #[allow(clippy::too_many_arguments)]
     pub fn sequence_to_one(
         &self,
         gpu: &Gpu,
         pass: &mut wgpu::ComputePass<'_>,
-        width: u32,
-        height: u32,
+        views: std::ops::Range<u32>,
+        cells: (u32, u32),
         hypotheses: u32,
         features: &GpuFeatures,
         cameras: &Tensor,
         depths: &Tensor,
         costs: &Tensor,
     ) {
-        let count = features.views * hypotheses * width * height;
-        let p = features.params([width, height, hypotheses, count]);
+        let count = views.len() as u32 * hypotheses * cells.0 * cells.1;
+        let mut p = features.params([cells.0, cells.1, hypotheses, count]);
+        p.first_view = views.start;
         let params = gpu.uniform("sequence_to_one_cost_volume", &p);
         let mut bindings = vec![
             (0, params.as_entire_binding()),
@@ -107,6 +114,37 @@ impl MultiViewCost {
         ];
         bindings.extend(features.page_bindings());
         self.shader.dispatch(gpu, pass, "sequence_to_one_cost_volume", &bindings, count as u64);
+    }
+
+    /// Sweep volumes `[views.len(), T, h, w]` around `prior` (cell depth `[all V, h, w]`,
+    /// 0 = none): hypothesis j at `prior · exp(step (j − (T−1)/2))`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn refine(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        views: std::ops::Range<u32>,
+        cells: (u32, u32),
+        hypotheses: u32,
+        step: f32,
+        features: &GpuFeatures,
+        cameras: &Tensor,
+        prior: &Tensor,
+        costs: &Tensor,
+    ) {
+        let count = views.len() as u32 * hypotheses * cells.0 * cells.1;
+        let mut p = features.params([cells.0, cells.1, hypotheses, count]);
+        p.first_view = views.start;
+        p.sweep_step = step;
+        let params = gpu.uniform("refine_cost_volume", &p);
+        let mut bindings = vec![
+            (0, params.as_entire_binding()),
+            (1, cameras.binding()),
+            (7, costs.binding()),
+            (8, prior.binding()),
+        ];
+        bindings.extend(features.page_bindings());
+        self.shader.dispatch(gpu, pass, "refine_cost_volume", &bindings, count as u64);
     }
 }
 
@@ -185,12 +223,63 @@ mod tests {
             let cameras = upload_cameras(gpu, &cams).unwrap();
             let depth_gpu = gpu.upload("depths", &depths).unwrap();
             let costs = gpu.zeros("seq2one", 4 * expected.len() as u64).unwrap();
+            // Two chunks of views, as when the volumes exceed one binding.
+            let split = (views / 2) as u32;
+            let per_view = t * (w * h) as usize;
+            let first = gpu.zeros("seq2one a", 4 * (split as usize * per_view) as u64).unwrap();
             run(gpu, |pass| {
-                kernel.sequence_to_one(gpu, pass, w, h, t as u32, &gpu_features, &cameras, &depth_gpu, &costs)
+                kernel.sequence_to_one(
+                    gpu,
+                    pass,
+                    0..split,
+                    (w, h),
+                    t as u32,
+                    &gpu_features,
+                    &cameras,
+                    &depth_gpu,
+                    &first,
+                );
+                let rest = split..views as u32;
+                kernel.sequence_to_one(
+                    gpu,
+                    pass,
+                    rest,
+                    (w, h),
+                    t as u32,
+                    &gpu_features,
+                    &cameras,
+                    &depth_gpu,
+                    &costs,
+                );
             });
-            let got = gpu.read::<f32>(&costs).unwrap();
+            let mut got = gpu.read::<f32>(&first).unwrap();
+            got.extend(&gpu.read::<f32>(&costs).unwrap()[..(views - split as usize) * per_view]);
             assert_samples_close(&format!("sequence-to-one, {views} views"), &got, &expected, COST_TOLERANCE);
         }
+    }
+
+    #[test]
+    fn sweeps_around_a_prior_match_the_reference() {
+        let gpu = test_scenes::gpu();
+        let kernel = MultiViewCost::new(gpu).unwrap();
+        let views = 3;
+        let (cams, features) = scene(views, 66, 42);
+        let (w, h) = (33u32, 21u32);
+        let prior: Vec<f32> = (0..views * (w * h) as usize)
+            .map(|i| if i % 9 == 0 { 0.0 } else { 2.0 + (i % 37) as f32 * 0.2 })
+            .collect();
+        let (t, step) = (8usize, 0.02f32);
+        let expected = reference::sweep_volumes(&features, &cams, &prior, t, step as f64, w, h);
+        let gpu_features =
+            upload_features(gpu, &features.data, views as u32, features.width, features.height).unwrap();
+        let cameras = upload_cameras(gpu, &cams).unwrap();
+        let prior_gpu = gpu.upload("prior", &prior).unwrap();
+        let costs = gpu.zeros("sweep", 4 * expected.len() as u64).unwrap();
+        run(gpu, |pass| {
+            let all = 0..views as u32;
+            kernel.refine(gpu, pass, all, (w, h), t as u32, step, &gpu_features, &cameras, &prior_gpu, &costs)
+        });
+        assert_samples_close("sweep", &gpu.read::<f32>(&costs).unwrap(), &expected, COST_TOLERANCE);
     }
 
     #[test]

@@ -10,6 +10,7 @@ pub mod classical_depth;
 pub mod frustum_bounds;
 pub mod global_cost_volume;
 pub mod ncc_features;
+pub mod network;
 pub mod ray_map;
 mod shader;
 pub mod view_volumes;

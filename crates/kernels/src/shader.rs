@@ -10,6 +10,14 @@ pub const SOURCES: &[(&str, &str)] = &[
     ("global_cost_volume.wgsl", include_str!("../../../shaders/global_cost_volume.wgsl")),
     ("view_volumes.wgsl", include_str!("../../../shaders/view_volumes.wgsl")),
     ("classical_depth.wgsl", include_str!("../../../shaders/classical_depth.wgsl")),
+    ("matmul.wgsl", include_str!("../../../shaders/matmul.wgsl")),
+    ("attention.wgsl", include_str!("../../../shaders/attention.wgsl")),
+    ("normalization.wgsl", include_str!("../../../shaders/normalization.wgsl")),
+    ("elementwise.wgsl", include_str!("../../../shaders/elementwise.wgsl")),
+    ("convolution.wgsl", include_str!("../../../shaders/convolution.wgsl")),
+    ("pooling.wgsl", include_str!("../../../shaders/pooling.wgsl")),
+    ("resample.wgsl", include_str!("../../../shaders/resample.wgsl")),
+    ("layout.wgsl", include_str!("../../../shaders/layout.wgsl")),
 ];
 
 /// Threads per workgroup of every 1D kernel (`WORKGROUP` in common.wgsl).

@@ -15,6 +15,7 @@ pub struct ViewVolumeParams {
     pub width: u32,
     pub height: u32,
     pub hypotheses: u32,
+    /// G_u, G_v, G_z and the first view sampled.
     pub grid: [u32; 4],
     pub box_lo: [f32; 4],
     pub box_hi: [f32; 4],
@@ -22,7 +23,15 @@ pub struct ViewVolumeParams {
 }
 
 impl ViewVolumeParams {
-    pub fn new(grid: &GlobalGrid, views: u32, width: u32, height: u32, hypotheses: u32) -> Self {
+    /// Volumes of `views` views starting at `first_view`, on a `width x height` cell grid.
+    pub fn new(
+        grid: &GlobalGrid,
+        first_view: u32,
+        views: u32,
+        width: u32,
+        height: u32,
+        hypotheses: u32,
+    ) -> Self {
         let (lo, hi, cell) = (grid.frustum.lo, grid.frustum.hi, grid.cell_size());
         let [gu, gv, gz] = grid.cells;
         ViewVolumeParams {
@@ -30,7 +39,7 @@ impl ViewVolumeParams {
             width,
             height,
             hypotheses,
-            grid: [gu, gv, gz, 0],
+            grid: [gu, gv, gz, first_view],
             box_lo: [lo.x as f32, lo.y as f32, lo.z as f32, BOX_FACE_TOLERANCE],
             box_hi: [hi.x as f32, hi.y as f32, hi.z as f32, 0.0],
             cell: [cell.x as f32, cell.y as f32, cell.z as f32, 0.0],
@@ -98,7 +107,7 @@ mod tests {
             let global = reference::global_cost_volume(&features, &cams, &range, t).unwrap();
             let expected = reference::view_volumes(&global, &cams, &range, t, grid_w, grid_h);
             let depths: Vec<f32> = range.hypotheses(t).iter().map(|d| *d as f32).collect();
-            let p = ViewVolumeParams::new(&global.grid, views as u32, grid_w, grid_h, t as u32);
+            let p = ViewVolumeParams::new(&global.grid, 0, views as u32, grid_w, grid_h, t as u32);
             let cameras = upload_cameras(gpu, &cams).unwrap();
             let depth_gpu = gpu.upload("depths", &depths).unwrap();
             let global_gpu = gpu.upload("global", &global.values_f32()).unwrap();

@@ -31,14 +31,25 @@ pub fn best_hypothesis(column: &[f32]) -> (f64, f32) {
     (index, column[best])
 }
 
-/// Winner-take-all over volumes `[V, T, h, w]`: depth `exp(log d_min + log(d_max/d_min) ĵ/(T−1))`
-/// and confidence `C[j*]`, with cells below `min_confidence` invalid (depth 0).
+/// Where the hypotheses of a volume lie.
+#[derive(Debug, Clone, Copy)]
+pub enum Hypotheses<'a> {
+    /// The log-spaced hypotheses of a depth range, the same for every cell.
+    Range(&'a DepthRange),
+    /// A sweep around a prior depth per cell `[V, h, w]` (0 = none): hypothesis j at
+    /// `prior · exp(step (j − (T−1)/2))`.
+    Sweep { prior: &'a [f32], step: f64 },
+}
+
+/// Winner-take-all over volumes `[V, T, h, w]`: depth at the refined index ĵ (for a
+/// range, `exp(log d_min + log(d_max/d_min) ĵ/(T−1))`) and confidence `C[j*]`, with
+/// cells below `min_confidence` (or without a prior) invalid (depth 0).
 pub fn winner_take_all(
     volumes: &[f32],
     views: usize,
     hypotheses: usize,
     cells: usize,
-    range: &DepthRange,
+    placement: Hypotheses<'_>,
     min_confidence: f32,
 ) -> CellDepth {
     let mut depth = Vec::with_capacity(views * cells);
@@ -50,8 +61,13 @@ pub fn winner_take_all(
                 *c = volumes[(v * hypotheses + j) * cells + cell];
             }
             let (index, conf) = best_hypothesis(&column);
-            let valid = conf >= min_confidence;
-            depth.push(if valid { range.depth_at(index, hypotheses) as f32 } else { 0.0 });
+            let d = match placement {
+                Hypotheses::Range(range) => range.depth_at(index, hypotheses),
+                Hypotheses::Sweep { prior, step } => {
+                    prior[v * cells + cell] as f64 * (step * (index - 0.5 * (hypotheses as f64 - 1.0))).exp()
+                }
+            };
+            depth.push(if conf >= min_confidence && d > 0.0 { d as f32 } else { 0.0 });
             confidence.push(conf);
         }
     }
@@ -102,4 +118,85 @@ pub fn upsample(cells: &CellDepth, views: usize, w: u32, h: u32, width: u32, hei
         }
     }
     CellDepth { depth, confidence }
+}
+
+/// Geometric consistency between views' depth maps (forward-backward check).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Consistency {
+    /// Other views that must agree for a pixel to stay.
+    pub min_views: u32,
+    /// Largest distance in pixels between a pixel and its round trip through another view.
+    pub max_reprojection: f64,
+    /// Largest relative difference between a depth and its round trip's depth.
+    pub max_relative_depth: f64,
+}
+
+/// Keeps pixels of full-size depth maps `[V, H, W]` that at least `min_views` other
+/// views confirm: the pixel's point lands in view j on a pixel whose own point, brought
+/// back, is within `max_reprojection` px and `max_relative_depth` of the original.
+/// Returns the filtered depth and, per pixel, whether a threshold or pixel-boundary
+/// decision was within rounding (for comparing against `f32` GPU results).
+pub fn consistency_filter(
+    cameras: &[s2smvs_geometry::Camera],
+    depth: &[f32],
+    check: &Consistency,
+) -> (Vec<f32>, Vec<bool>) {
+    use glam::DVec2;
+    let (w, h) = (cameras[0].width as usize, cameras[0].height as usize);
+    let plane = w * h;
+    let mut out = depth.to_vec();
+    let mut near = vec![false; depth.len()];
+    for (i, cam) in cameras.iter().enumerate() {
+        for p in 0..plane {
+            let d = depth[i * plane + p] as f64;
+            if d <= 0.0 {
+                continue;
+            }
+            let pixel = DVec2::new((p % w) as f64 + 0.5, (p / w) as f64 + 0.5);
+            let point = cam.centre() + d * cam.ray(pixel);
+            let mut agreeing = 0;
+            for (j, other) in cameras.iter().enumerate() {
+                if j == i {
+                    continue;
+                }
+                let x = other.world_to_camera(point);
+                if x.z <= 0.0 {
+                    continue;
+                }
+                let q = other.camera_to_image(x);
+                let fraction = (q - q.floor()).min(q.ceil() - q);
+                if fraction.min_element() < 1e-4 {
+                    near[i * plane + p] = true;
+                }
+                if q.x < 0.0 || q.y < 0.0 || q.x >= w as f64 || q.y >= h as f64 {
+                    continue;
+                }
+                let (qx, qy) = (q.x as usize, q.y as usize);
+                let dj = depth[j * plane + qy * w + qx] as f64;
+                if dj <= 0.0 {
+                    continue;
+                }
+                let back = cam.world_to_camera(
+                    other.centre() + dj * other.ray(DVec2::new(qx as f64 + 0.5, qy as f64 + 0.5)),
+                );
+                if back.z <= 0.0 {
+                    continue;
+                }
+                let error = (cam.camera_to_image(back) - pixel).length();
+                let relative = (back.z - d).abs() / d;
+                if (error - check.max_reprojection).abs() < 1e-3
+                    || (relative - check.max_relative_depth).abs() < 1e-5
+                {
+                    near[i * plane + p] = true;
+                }
+                if error <= check.max_reprojection && relative <= check.max_relative_depth {
+                    agreeing += 1;
+                }
+            }
+            if agreeing < check.min_views {
+                out[i * plane + p] = 0.0;
+            }
+        }
+    }
+    (out, near)
 }

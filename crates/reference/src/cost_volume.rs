@@ -154,34 +154,33 @@ pub fn sample_global(volume: &GlobalVolume, p: DVec3) -> Sample {
     Sample { value, near_decision }
 }
 
-/// World point of hypothesis `depth` through cell `(x, y)` of `grid` over `camera`.
-fn cell_point(camera: &Camera, grid: &CellGrid, x: u32, y: u32, depth: f64) -> DVec3 {
-    camera.centre() + depth * camera.ray(grid.centre(x, y))
-}
-
 /// Visits every `(view, hypothesis, y, x)` of per-view volumes `[V, T, h_c, w_c]` in
-/// memory order and collects what `cost` gives for its world point.
+/// memory order; `depth(view, cell, j)` gives the hypothesis (None: value 0) and `cost`
+/// what the world point `c + d · ray` scores.
 fn per_view(
     cameras: &[Camera],
-    range: &DepthRange,
     hypotheses: usize,
     grid_width: u32,
     grid_height: u32,
+    depth: impl Fn(usize, usize, usize) -> Option<f64>,
     mut cost: impl FnMut(DVec3) -> Sample,
 ) -> Vec<Sample> {
-    let depths = range.hypotheses(hypotheses);
     let mut out = Vec::with_capacity(cameras.len() * hypotheses * (grid_width * grid_height) as usize);
-    for cam in cameras {
+    for (view, cam) in cameras.iter().enumerate() {
         let grid = CellGrid {
             width: grid_width,
             height: grid_height,
             image_width: cam.width,
             image_height: cam.height,
         };
-        for d in &depths {
+        for j in 0..hypotheses {
             for y in 0..grid_height {
                 for x in 0..grid_width {
-                    out.push(cost(cell_point(cam, &grid, x, y, *d)));
+                    let cell = (y * grid_width + x) as usize;
+                    out.push(match depth(view, cell, j) {
+                        Some(d) => cost(cam.centre() + d * cam.ray(grid.centre(x, y))),
+                        None => Sample { value: 0.0, near_decision: false },
+                    });
                 }
             }
         }
@@ -198,7 +197,15 @@ pub fn view_volumes(
     grid_width: u32,
     grid_height: u32,
 ) -> Vec<Sample> {
-    per_view(cameras, range, hypotheses, grid_width, grid_height, |p| sample_global(volume, p))
+    let depths = range.hypotheses(hypotheses);
+    per_view(
+        cameras,
+        hypotheses,
+        grid_width,
+        grid_height,
+        |_, _, j| Some(depths[j]),
+        |p| sample_global(volume, p),
+    )
 }
 
 /// The conventional sequence-to-one volumes: for each reference view, every hypothesis
@@ -212,7 +219,35 @@ pub fn sequence_to_one_volumes(
     grid_width: u32,
     grid_height: u32,
 ) -> Vec<Sample> {
-    per_view(cameras, range, hypotheses, grid_width, grid_height, |p| point_cost(features, cameras, p))
+    let depths = range.hypotheses(hypotheses);
+    per_view(
+        cameras,
+        hypotheses,
+        grid_width,
+        grid_height,
+        |_, _, j| Some(depths[j]),
+        |p| point_cost(features, cameras, p),
+    )
+}
+
+/// Per-view sweep volumes around a prior depth map `[V, h_c, w_c]` (0 = none):
+/// hypothesis j of a cell lies at `prior · exp(step (j − (T−1)/2))`.
+pub fn sweep_volumes(
+    features: &FeatureMaps,
+    cameras: &[Camera],
+    prior: &[f32],
+    hypotheses: usize,
+    step: f64,
+    grid_width: u32,
+    grid_height: u32,
+) -> Vec<Sample> {
+    let cells = (grid_width * grid_height) as usize;
+    let middle = 0.5 * (hypotheses as f64 - 1.0);
+    let depth = |view: usize, cell: usize, j: usize| {
+        let p = prior[view * cells + cell] as f64;
+        (p > 0.0).then(|| p * (step * (j as f64 - middle)).exp())
+    };
+    per_view(cameras, hypotheses, grid_width, grid_height, depth, |p| point_cost(features, cameras, p))
 }
 
 pub fn values_f32(samples: &[Sample]) -> Vec<f32> {
