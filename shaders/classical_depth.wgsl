@@ -17,6 +17,10 @@
 //                     confirm it: its point lands in view j on a pixel whose own point,
 //                     brought back, is within max_reprojection px and max_relative_depth
 //                     of the original; writes filtered [V,H,W]. One thread per pixel.
+// median_filter:      the median of the valid cell depths [V, h, w] in each
+//                     (2 radius + 1)^2 window (invalid where none is valid), into
+//                     `filtered`: it removes isolated outliers from a sweep's prior.
+//                     One thread per (view, cell).
 // Bindings: 0 params, 1 volumes, 2 cell depth (rw), 3 cell confidence (rw),
 //           4 depth [V,H,W] (rw), 5 confidence [V,H,W] (rw), 6 prior depth [all V, h, w],
 //           7 cameras [V], 8 filtered depth [V,H,W] (rw), 9 consistency (uniform).
@@ -35,7 +39,7 @@ struct Params {
     log_span: f32,
     first_view: u32,
     sweep_step: f32,
-    _pad0: u32,
+    median_radius: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
@@ -197,4 +201,44 @@ fn consistency_filter(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
         }
     }
     filtered[i] = select(0.0, d, agreeing >= consistency.min_views);
+}
+
+const MAX_WINDOW: u32 = 25u;
+
+@compute @workgroup_size(WORKGROUP)
+fn median_filter(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
+                 @builtin(num_workgroups) groups: vec3<u32>) {
+    let i = thread_index(wid, lid, groups);
+    let cells = params.width * params.height;
+    let view = i / cells;
+    if (view >= params.views) {
+        return;
+    }
+    let cell = i - view * cells;
+    let x = i32(cell % params.width);
+    let y = i32(cell / params.width);
+    let r = i32(min(params.median_radius, 2u));
+    var window: array<f32, 25>;
+    var n = 0u;
+    for (var dy = -r; dy <= r; dy++) {
+        for (var dx = -r; dx <= r; dx++) {
+            let sx = x + dx;
+            let sy = y + dy;
+            if (sx < 0 || sy < 0 || sx >= i32(params.width) || sy >= i32(params.height)) {
+                continue;
+            }
+            let d = cell_depth[view * cells + u32(sy) * params.width + u32(sx)];
+            if (d > 0.0) {
+                // Insertion keeps the window sorted.
+                var k = n;
+                while (k > 0u && window[k - 1u] > d) {
+                    window[k] = window[k - 1u];
+                    k--;
+                }
+                window[k] = d;
+                n++;
+            }
+        }
+    }
+    filtered[i] = select(0.0, window[n / 2u], n > 0u);
 }

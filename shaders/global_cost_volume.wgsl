@@ -10,6 +10,11 @@
 //                              prior is 0 (invalid); output [V, T, h, w].
 // The per-view entries cover views first_view .. first_view + V - 1 (chunks that fit a
 // binding) and write their output from index 0.
+// With exact_blocks set (refine only), a view's feature at its projection y is not
+// interpolated between stored stride-S blocks but built there: the 8x8 grey block
+// centred on y, sampled bilinearly (all 64 taps share one set of weights, so a 9x9
+// pixel window serves them), mean removed, L2-normalised. Interpolating stored blocks
+// favours depths whose projections land on the block grid; exact blocks do not.
 //
 // cost(p): every view v with x = R_v p + t_v, x_z > 0 and its pixel inside [0,W]x[0,H]
 // contributes F_v sampled bilinearly at (x_img * w/W - 0.5, y_img * h/H - 0.5), taps
@@ -18,7 +23,7 @@
 // Features are pixel-major [V,h,w,64] as vec4, split over up to four bindings ("pages")
 // of views_per_page views each so all views stay bound when they exceed one binding.
 // Bindings: 0 params, 1 cameras [V], 2 depths [T], 3..6 feature pages, 7 costs (rw),
-//           8 prior depth [all V, h, w] (refine only).
+//           8 prior depth [all V, h, w] (refine only), 9 grey images [V, H, W] (exact blocks).
 // Dispatch: one thread per output value, ceil(count / 64) workgroups, folded.
 
 struct Params {
@@ -31,8 +36,8 @@ struct Params {
     cell: vec4<f32>,     // cell size along u, v, log z
     first_view: u32,
     sweep_step: f32,     // log-depth step of refine_cost_volume
+    exact_blocks: u32,
     _pad0: u32,
-    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
@@ -44,6 +49,7 @@ struct Params {
 @group(0) @binding(6) var<storage, read> page3: array<vec4<f32>>;
 @group(0) @binding(7) var<storage, read_write> costs: array<f32>;
 @group(0) @binding(8) var<storage, read> prior: array<f32>;
+@group(0) @binding(9) var<storage, read> grey: array<f32>;
 
 const VEC4S: u32 = 16u;
 
@@ -56,12 +62,78 @@ fn feature(page: u32, index: u32) -> vec4<f32> {
     }
 }
 
-fn cost(p: vec3<f32>) -> f32 {
-    var sum: array<vec4<f32>, 16>;
-    var squares = 0.0;
-    var seeing = 0u;
+// Stored feature of view v at continuous feature coordinates f: bilinear over the
+// four nearest blocks, taps clamped.
+fn interpolated_feature(v: u32, f: vec2<f32>, out: ptr<function, array<vec4<f32>, 16>>) {
     let fw = params.feature_width;
     let fh = params.feature_height;
+    let base = floor(f);
+    let t = f - base;
+    let x0 = u32(clamp(base.x, 0.0, f32(fw - 1u)));
+    let x1 = u32(clamp(base.x + 1.0, 0.0, f32(fw - 1u)));
+    let y0 = u32(clamp(base.y, 0.0, f32(fh - 1u)));
+    let y1 = u32(clamp(base.y + 1.0, 0.0, f32(fh - 1u)));
+    let page = v / params.views_per_page;
+    let start = (v - page * params.views_per_page) * fw * fh;
+    let i00 = (start + y0 * fw + x0) * VEC4S;
+    let i01 = (start + y0 * fw + x1) * VEC4S;
+    let i10 = (start + y1 * fw + x0) * VEC4S;
+    let i11 = (start + y1 * fw + x1) * VEC4S;
+    let w00 = (1.0 - t.x) * (1.0 - t.y);
+    let w01 = t.x * (1.0 - t.y);
+    let w10 = (1.0 - t.x) * t.y;
+    let w11 = t.x * t.y;
+    for (var c = 0u; c < VEC4S; c++) {
+        (*out)[c] = w00 * feature(page, i00 + c) + w01 * feature(page, i01 + c)
+                  + w10 * feature(page, i10 + c) + w11 * feature(page, i11 + c);
+    }
+}
+
+// The NCC block of view v built at continuous image point `pix` (see the header).
+fn exact_block(v: u32, pix: vec2<f32>, size: vec2<f32>, out: ptr<function, array<vec4<f32>, 16>>) {
+    let w = i32(size.x);
+    let h = i32(size.y);
+    // Tap k of the block sits at pix + (k - 3.5); in pixel-centre coordinates that is
+    // pix - 4 + k, so all taps share the fraction of pix - 4.
+    let origin = pix - 4.0;
+    let base = floor(origin);
+    let t = origin - base;
+    let x0 = i32(base.x);
+    let y0 = i32(base.y);
+    let plane = u32(w * h) * v;
+    var window: array<f32, 81>;
+    for (var dy = 0; dy < 9; dy++) {
+        let sy = clamp(y0 + dy, 0, h - 1);
+        for (var dx = 0; dx < 9; dx++) {
+            window[dy * 9 + dx] = grey[plane + u32(sy * w + clamp(x0 + dx, 0, w - 1))];
+        }
+    }
+    var block: array<f32, 64>;
+    var sum = 0.0;
+    for (var k = 0; k < 64; k++) {
+        let i = (k / 8) * 9 + k % 8;
+        let g = mix(mix(window[i], window[i + 1], t.x), mix(window[i + 9], window[i + 10], t.x), t.y);
+        block[k] = g;
+        sum += g;
+    }
+    let mean = sum / 64.0;
+    var squares = 0.0;
+    for (var k = 0; k < 64; k++) {
+        block[k] -= mean;
+        squares += block[k] * block[k];
+    }
+    let norm = sqrt(squares);
+    let scale = select(1.0 / norm, 0.0, norm < 1e-6);
+    for (var c = 0; c < 16; c++) {
+        (*out)[c] = vec4<f32>(block[4 * c], block[4 * c + 1], block[4 * c + 2], block[4 * c + 3]) * scale;
+    }
+}
+
+fn cost(p: vec3<f32>) -> f32 {
+    var sum: array<vec4<f32>, 16>;
+    var value: array<vec4<f32>, 16>;
+    var squares = 0.0;
+    var seeing = 0u;
     for (var v = 0u; v < params.views; v++) {
         let cam = cameras[v];
         let x = cam.rotation * p + cam.translation.xyz;
@@ -72,28 +144,15 @@ fn cost(p: vec3<f32>) -> f32 {
         if (any(pix < vec2<f32>(0.0)) || any(pix > cam.size.xy)) {
             continue;
         }
-        let f = pix * vec2<f32>(f32(fw), f32(fh)) / cam.size.xy - 0.5;
-        let base = floor(f);
-        let t = f - base;
-        let x0 = u32(clamp(base.x, 0.0, f32(fw - 1u)));
-        let x1 = u32(clamp(base.x + 1.0, 0.0, f32(fw - 1u)));
-        let y0 = u32(clamp(base.y, 0.0, f32(fh - 1u)));
-        let y1 = u32(clamp(base.y + 1.0, 0.0, f32(fh - 1u)));
-        let page = v / params.views_per_page;
-        let start = (v - page * params.views_per_page) * fw * fh;
-        let i00 = (start + y0 * fw + x0) * VEC4S;
-        let i01 = (start + y0 * fw + x1) * VEC4S;
-        let i10 = (start + y1 * fw + x0) * VEC4S;
-        let i11 = (start + y1 * fw + x1) * VEC4S;
-        let w00 = (1.0 - t.x) * (1.0 - t.y);
-        let w01 = t.x * (1.0 - t.y);
-        let w10 = (1.0 - t.x) * t.y;
-        let w11 = t.x * t.y;
+        if (params.exact_blocks != 0u) {
+            exact_block(v, pix, cam.size.xy, &value);
+        } else {
+            let f = pix * vec2<f32>(f32(params.feature_width), f32(params.feature_height)) / cam.size.xy - 0.5;
+            interpolated_feature(v, f, &value);
+        }
         for (var c = 0u; c < VEC4S; c++) {
-            let value = w00 * feature(page, i00 + c) + w01 * feature(page, i01 + c)
-                      + w10 * feature(page, i10 + c) + w11 * feature(page, i11 + c);
-            sum[c] += value;
-            squares += dot(value, value);
+            sum[c] += value[c];
+            squares += dot(value[c], value[c]);
         }
         seeing += 1u;
     }

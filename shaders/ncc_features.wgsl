@@ -4,8 +4,12 @@
 // 0.299R + 0.587G + 0.114B centred on the location (columns S*x + S/2 - 4 ... + 3,
 // indices clamped), minus its mean, divided by its L2 norm (zero when the norm is
 // below 1e-6), so dot products of two features are NCC values.
-// Bindings: 0 params, 1 images [V,3,H,W] RGB in [0,1], 2 features [V,h,w,64] as vec4 (rw).
-// Dispatch: one thread per (view, y, x) feature location, ceil(V*h*w / 64) workgroups, folded.
+// grey_images: the grey values [V,H,W] themselves, for kernels that build blocks at
+// continuous positions (global_cost_volume.wgsl's exact-block sweep).
+// Bindings: 0 params, 1 images [V,3,H,W] RGB in [0,1], 2 features [V,h,w,64] as vec4 (rw),
+//           3 grey [V,H,W] (rw).
+// Dispatch: one thread per (view, y, x) feature location (grey: per pixel),
+//           ceil(threads / 64) workgroups, folded.
 
 struct Params {
     width: u32,
@@ -14,13 +18,18 @@ struct Params {
     stride: u32,
     feature_width: u32,
     feature_height: u32,
+    grey_offset: u32,   // where this page's grey images start in the grey buffer
     _pad0: u32,
-    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> images: array<f32>;
 @group(0) @binding(2) var<storage, read_write> features: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read_write> grey: array<f32>;
+
+fn grey_at(image: u32, plane: u32, p: u32) -> f32 {
+    return 0.299 * images[image + p] + 0.587 * images[image + p + plane] + 0.114 * images[image + p + 2u * plane];
+}
 
 const BLOCK: i32 = 8;
 const FLAT_NORM: f32 = 1e-6;
@@ -47,8 +56,7 @@ fn ncc_features(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
         let sy = u32(clamp(y0 + dy, 0, i32(params.height) - 1));
         for (var dx = 0; dx < BLOCK; dx++) {
             let sx = u32(clamp(x0 + dx, 0, i32(params.width) - 1));
-            let p = image + sy * params.width + sx;
-            let g = 0.299 * images[p] + 0.587 * images[p + plane] + 0.114 * images[p + 2u * plane];
+            let g = grey_at(image, plane, sy * params.width + sx);
             block[dy * BLOCK + dx] = g;
             sum += g;
         }
@@ -65,4 +73,16 @@ fn ncc_features(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
     for (var k = 0; k < 16; k++) {
         features[out + u32(k)] = (vec4<f32>(block[4 * k], block[4 * k + 1], block[4 * k + 2], block[4 * k + 3]) - mean) * scale;
     }
+}
+
+@compute @workgroup_size(WORKGROUP)
+fn grey_images(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
+               @builtin(num_workgroups) groups: vec3<u32>) {
+    let i = thread_index(wid, lid, groups);
+    let plane = params.width * params.height;
+    let view = i / plane;
+    if (view >= params.views) {
+        return;
+    }
+    grey[params.grey_offset + i] = grey_at(view * 3u * plane, plane, i - view * plane);
 }

@@ -357,6 +357,10 @@ def rebase_to_view0(R: torch.Tensor, t: torch.Tensor):
     R0, t0 = R[0], t[0]
     Rn = R @ R0.T
     tn = t - (Rn @ t0[:, None])[..., 0]
+    # View 0 exactly (I, 0) as §0 states, also when R0 is only orthonormal to input
+    # rounding (F32 cameras: R0 R0^T - I ~ 1e-8).
+    Rn[0] = torch.eye(3, dtype=R.dtype)
+    tn[0] = 0.0
     return Rn, tn
 
 

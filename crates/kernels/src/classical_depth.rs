@@ -21,7 +21,8 @@ pub struct ClassicalParams {
     pub first_view: u32,
     /// Log-depth step of a sweep around a prior; 0 for the global range.
     pub sweep_step: f32,
-    pub _pad: u32,
+    /// Window radius of `median_filter` (at most 2).
+    pub median_radius: u32,
 }
 
 impl ClassicalParams {
@@ -46,7 +47,7 @@ impl ClassicalParams {
             log_span: range.log_span() as f32,
             first_view: 0,
             sweep_step: 0.0,
-            _pad: 0,
+            median_radius: 1,
         }
     }
 
@@ -80,7 +81,7 @@ pub struct ClassicalDepth {
 
 impl ClassicalDepth {
     pub fn new(gpu: &Gpu) -> Result<Self, GpuError> {
-        let entries = ["winner_take_all", "upsample_log_depth", "consistency_filter"];
+        let entries = ["winner_take_all", "upsample_log_depth", "consistency_filter", "median_filter"];
         Ok(ClassicalDepth { shader: Shader::new(gpu, "classical_depth.wgsl", &entries)? })
     }
 
@@ -128,6 +129,20 @@ impl ClassicalDepth {
             (5, confidence.binding()),
         ];
         self.shader.dispatch(gpu, pass, "upsample_log_depth", &bindings, p.pixels());
+    }
+
+    /// `filtered` `[V, h, w]`: the median of the valid `cell_depth` values around each cell.
+    pub fn median_filter(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        p: &ClassicalParams,
+        cell_depth: &Tensor,
+        filtered: &Tensor,
+    ) {
+        let params = gpu.uniform("median_filter", p);
+        let bindings = [(0, params.as_entire_binding()), (2, cell_depth.binding()), (8, filtered.binding())];
+        self.shader.dispatch(gpu, pass, "median_filter", &bindings, p.cells());
     }
 
     /// `filtered` `[V, H, W]`: `depth` where at least `c.min_views` other views confirm it.
@@ -261,6 +276,29 @@ mod sweep_and_consistency_tests {
         let expected = reference::winner_take_all(&input, views, t, cells, placement, 0.3);
         assert_close("sweep depth", &gpu.read::<f32>(&cell_depth).unwrap(), &expected.depth, 0.0, 1e-5);
         assert!(expected.depth.iter().filter(|d| **d > 0.0).count() > cells / 2);
+    }
+
+    #[test]
+    fn median_filter_matches_the_reference() {
+        let gpu = test_scenes::gpu();
+        let kernel = ClassicalDepth::new(gpu).unwrap();
+        let (views, w, h) = (3usize, 19u32, 13u32);
+        let depth: Vec<f32> = (0..views * (w * h) as usize)
+            .map(|i| if i % 4 == 1 { 0.0 } else { ((i * 7919) % 101) as f32 })
+            .collect();
+        let range = s2smvs_geometry::DepthRange::new(1.0, 2.0).unwrap();
+        let input = gpu.upload("depth", &depth).unwrap();
+        let filtered = gpu.zeros("filtered", 4 * depth.len() as u64).unwrap();
+        for radius in [1u32, 2] {
+            let p = ClassicalParams {
+                median_radius: radius,
+                ..ClassicalParams::new(3, 1, (w, h), (w, h), &range, 0.0)
+            };
+            run(gpu, |pass| kernel.median_filter(gpu, pass, &p, &input, &filtered));
+            let expected = reference::median_filter(&depth, views, w as usize, h as usize, radius as usize);
+            // A median selects one of its inputs: exact.
+            assert_close("median", &gpu.read::<f32>(&filtered).unwrap(), &expected, 0.0, 0.0);
+        }
     }
 
     #[test]

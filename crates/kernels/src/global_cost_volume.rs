@@ -21,7 +21,8 @@ pub struct CostParams {
     pub cell: [f32; 4],
     pub first_view: u32,
     pub sweep_step: f32,
-    pub _pad: [u32; 2],
+    pub exact_blocks: u32,
+    pub _pad: u32,
 }
 
 /// Matching features on the GPU: pixel-major `[V, h, w, 64]`, paged by views.
@@ -44,13 +45,20 @@ impl GpuFeatures {
             cell: [0.0; 4],
             first_view: 0,
             sweep_step: 0.0,
-            _pad: [0; 2],
+            exact_blocks: 0,
+            _pad: 0,
         }
     }
 
-    fn page_bindings(&self) -> impl Iterator<Item = (u32, wgpu::BindingResource<'_>)> {
+    /// The feature pages (unused ones repeat page 0) and the grey images of exact
+    /// blocks, which every entry binds because `cost()` can read them; page 0 stands in
+    /// when the dispatch does not use exact blocks.
+    fn page_bindings<'a>(&'a self, grey: Option<&'a Tensor>) -> Vec<(u32, wgpu::BindingResource<'a>)> {
         let pages = &self.tensor.pages;
-        (0..FEATURE_PAGES).map(move |i| (3 + i as u32, pages.get(i).unwrap_or(&pages[0]).binding()))
+        let mut out: Vec<_> =
+            (0..FEATURE_PAGES).map(|i| (3 + i as u32, pages.get(i).unwrap_or(&pages[0]).binding())).collect();
+        out.push((9, grey.unwrap_or(&pages[0]).binding()));
+        out
     }
 }
 
@@ -83,7 +91,7 @@ impl MultiViewCost {
         let params = gpu.uniform("global_cost_volume", &p);
         let mut bindings =
             vec![(0, params.as_entire_binding()), (1, cameras.binding()), (7, costs.binding())];
-        bindings.extend(features.page_bindings());
+        bindings.extend(features.page_bindings(None));
         self.shader.dispatch(gpu, pass, "global_cost_volume", &bindings, count as u64);
     }
 
@@ -112,12 +120,14 @@ impl MultiViewCost {
             (2, depths.binding()),
             (7, costs.binding()),
         ];
-        bindings.extend(features.page_bindings());
+        bindings.extend(features.page_bindings(None));
         self.shader.dispatch(gpu, pass, "sequence_to_one_cost_volume", &bindings, count as u64);
     }
 
     /// Sweep volumes `[views.len(), T, h, w]` around `prior` (cell depth `[all V, h, w]`,
-    /// 0 = none): hypothesis j at `prior · exp(step (j − (T−1)/2))`.
+    /// 0 = none): hypothesis j at `prior · exp(step (j − (T−1)/2))`. With `grey` images
+    /// `[V, H, W]` the blocks are built at each projection (exact blocks) instead of
+    /// interpolated from `features`.
     #[allow(clippy::too_many_arguments)]
     pub fn refine(
         &self,
@@ -128,6 +138,7 @@ impl MultiViewCost {
         hypotheses: u32,
         step: f32,
         features: &GpuFeatures,
+        grey: Option<&Tensor>,
         cameras: &Tensor,
         prior: &Tensor,
         costs: &Tensor,
@@ -136,6 +147,7 @@ impl MultiViewCost {
         let mut p = features.params([cells.0, cells.1, hypotheses, count]);
         p.first_view = views.start;
         p.sweep_step = step;
+        p.exact_blocks = grey.is_some() as u32;
         let params = gpu.uniform("refine_cost_volume", &p);
         let mut bindings = vec![
             (0, params.as_entire_binding()),
@@ -143,7 +155,7 @@ impl MultiViewCost {
             (7, costs.binding()),
             (8, prior.binding()),
         ];
-        bindings.extend(features.page_bindings());
+        bindings.extend(features.page_bindings(grey));
         self.shader.dispatch(gpu, pass, "refine_cost_volume", &bindings, count as u64);
     }
 }
@@ -167,7 +179,7 @@ mod tests {
     use crate::test_scenes::{self, assert_samples_close, run};
     use s2smvs_geometry::{DepthRange, FrustumBox};
     use s2smvs_reference::cost_volume as reference;
-    use s2smvs_reference::features::ncc_features;
+    use s2smvs_reference::features::{grey_images, ncc_features};
 
     /// The cost is a mean of NCC products (|value| <= 1) accumulated over up to 8 views
     /// x 4 taps x 64 channels in f32; 2e-5 absolute covers that summation. Samples whose
@@ -269,17 +281,42 @@ mod tests {
             .map(|i| if i % 9 == 0 { 0.0 } else { 2.0 + (i % 37) as f32 * 0.2 })
             .collect();
         let (t, step) = (8usize, 0.02f32);
-        let expected = reference::sweep_volumes(&features, &cams, &prior, t, step as f64, w, h);
+        let images = test_scenes::textured_images(views, 66, 42, 11);
+        let grey = grey_images(&images, views, 66, 42);
         let gpu_features =
             upload_features(gpu, &features.data, views as u32, features.width, features.height).unwrap();
+        let grey_gpu = gpu.upload("grey", &grey).unwrap();
         let cameras = upload_cameras(gpu, &cams).unwrap();
         let prior_gpu = gpu.upload("prior", &prior).unwrap();
-        let costs = gpu.zeros("sweep", 4 * expected.len() as u64).unwrap();
-        run(gpu, |pass| {
-            let all = 0..views as u32;
-            kernel.refine(gpu, pass, all, (w, h), t as u32, step, &gpu_features, &cameras, &prior_gpu, &costs)
-        });
-        assert_samples_close("sweep", &gpu.read::<f32>(&costs).unwrap(), &expected, COST_TOLERANCE);
+        for exact in [false, true] {
+            let matching = if exact {
+                reference::Matching::ExactBlocks { grey: &grey }
+            } else {
+                reference::Matching::Interpolated(&features)
+            };
+            let expected = reference::sweep_volumes(matching, &cams, &prior, t, step as f64, w, h);
+            let costs = gpu.zeros("sweep", 4 * expected.len() as u64).unwrap();
+            let grey_binding = exact.then_some(&grey_gpu);
+            run(gpu, |pass| {
+                let all = 0..views as u32;
+                let f = &gpu_features;
+                kernel.refine(
+                    gpu,
+                    pass,
+                    all,
+                    (w, h),
+                    t as u32,
+                    step,
+                    f,
+                    grey_binding,
+                    &cameras,
+                    &prior_gpu,
+                    &costs,
+                )
+            });
+            let what = if exact { "sweep, exact blocks" } else { "sweep, interpolated" };
+            assert_samples_close(what, &gpu.read::<f32>(&costs).unwrap(), &expected, COST_TOLERANCE);
+        }
     }
 
     #[test]

@@ -13,7 +13,9 @@ pub struct NccParams {
     pub stride: u32,
     pub feature_width: u32,
     pub feature_height: u32,
-    pub _pad: [u32; 2],
+    /// Element offset at which `grey` writes (pages of views into one buffer).
+    pub grey_offset: u32,
+    pub _pad: u32,
 }
 
 impl NccParams {
@@ -25,7 +27,8 @@ impl NccParams {
             stride,
             feature_width: width / stride,
             feature_height: height / stride,
-            _pad: [0; 2],
+            grey_offset: 0,
+            _pad: 0,
         }
     }
 
@@ -45,7 +48,7 @@ pub struct NccFeatures {
 
 impl NccFeatures {
     pub fn new(gpu: &Gpu) -> Result<Self, GpuError> {
-        Ok(NccFeatures { shader: Shader::new(gpu, "ncc_features.wgsl", &["ncc_features"])? })
+        Ok(NccFeatures { shader: Shader::new(gpu, "ncc_features.wgsl", &["ncc_features", "grey_images"])? })
     }
 
     /// `features` `[V, h, w, 64]` from planar RGB `images` `[V, 3, H, W]`.
@@ -61,13 +64,28 @@ impl NccFeatures {
         let bindings = [(0, params.as_entire_binding()), (1, images.binding()), (2, features.binding())];
         self.shader.dispatch(gpu, pass, "ncc_features", &bindings, p.locations());
     }
+
+    /// Grey images `[V, H, W]` from planar RGB `images` `[V, 3, H, W]` (`p.stride` unused).
+    pub fn grey(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        p: &NccParams,
+        images: &Tensor,
+        grey: &Tensor,
+    ) {
+        let params = gpu.uniform("grey_images", p);
+        let bindings = [(0, params.as_entire_binding()), (1, images.binding()), (3, grey.binding())];
+        let pixels = p.views as u64 * p.width as u64 * p.height as u64;
+        self.shader.dispatch(gpu, pass, "grey_images", &bindings, pixels);
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::test_scenes::{self, assert_close, run};
-    use s2smvs_reference::features::ncc_features;
+    use s2smvs_reference::features::{grey_images, ncc_features};
 
     #[test]
     fn features_match_the_reference_including_flat_blocks_and_borders() {
@@ -88,6 +106,16 @@ mod tests {
             let features = gpu.zeros("features", p.feature_bytes()).unwrap();
             run(gpu, |pass| kernel.encode(gpu, pass, &p, &input, &features));
             let expected = ncc_features(&images, 3, w, h, stride);
+            let grey = gpu.zeros("grey", 4 * 3 * (w * h) as u64).unwrap();
+            run(gpu, |pass| kernel.grey(gpu, pass, &p, &input, &grey));
+            // One weighted sum of three values: a couple of ulps.
+            assert_close(
+                "grey",
+                &gpu.read::<f32>(&grey).unwrap(),
+                &grey_images(&images, 3, w, h),
+                1e-6,
+                1e-6,
+            );
             // Unit vectors from 64 f32 sums of O(1) grey values: mean and norm carry
             // about 64 ulps, so 1e-5 on components of magnitude up to 1.
             assert_close("ncc features", &gpu.read::<f32>(&features).unwrap(), &expected.data, 1e-5, 1e-4);

@@ -200,3 +200,25 @@ pub fn consistency_filter(
     }
     (out, near)
 }
+
+/// Median of the valid values (> 0) of cell maps `[V, h, w]` in each
+/// `(2 radius + 1)²` window (the upper median for even counts), 0 where none is valid.
+pub fn median_filter(depth: &[f32], views: usize, w: usize, h: usize, radius: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(depth.len());
+    for v in 0..views {
+        for y in 0..h {
+            for x in 0..w {
+                let mut window: Vec<f32> = (y.saturating_sub(radius)..(y + radius + 1).min(h))
+                    .flat_map(|yy| {
+                        (x.saturating_sub(radius)..(x + radius + 1).min(w)).map(move |xx| (yy, xx))
+                    })
+                    .map(|(yy, xx)| depth[(v * h + yy) * w + xx])
+                    .filter(|d| *d > 0.0)
+                    .collect();
+                window.sort_by(f32::total_cmp);
+                out.push(window.get(window.len() / 2).copied().unwrap_or(0.0));
+            }
+        }
+    }
+    out
+}

@@ -1,7 +1,7 @@
 //! Global cost volume (MODEL.md §3) and the conventional per-view (sequence-to-one)
 //! volume it replaces, both from the same per-point cost.
 
-use crate::features::FeatureMaps;
+use crate::features::{block_at, FeatureMaps};
 use glam::{DVec2, DVec3};
 use s2smvs_geometry::{Camera, CellGrid, DepthRange, FrustumBox, GeometryError, GlobalGrid};
 
@@ -42,11 +42,29 @@ fn sample_features(features: &FeatureMaps, view: usize, fx: f64, fy: f64, out: &
     }
 }
 
+/// How a view's feature at its projection of a point is obtained.
+#[derive(Debug, Clone, Copy)]
+pub enum Matching<'a> {
+    /// Bilinear between the stored blocks of the stride grid (MODEL.md §3).
+    Interpolated(&'a FeatureMaps),
+    /// The 8x8 block built at the projection itself from grey images `[V, H, W]`.
+    ExactBlocks { grey: &'a [f32] },
+}
+
 /// Visibility-aware multi-view cost of a view-0-frame point: the mean of `⟨F_i, F_j⟩`
 /// over ordered pairs of distinct views that see it, `(‖S‖² − Q) / (n (n − 1))`.
 pub fn point_cost(features: &FeatureMaps, cameras: &[Camera], p: DVec3) -> Sample {
-    let mut sum = vec![0.0f64; features.channels];
-    let mut f = vec![0.0f64; features.channels];
+    matching_cost(Matching::Interpolated(features), cameras, p)
+}
+
+/// [`point_cost`] with the features obtained as `matching` says.
+pub fn matching_cost(matching: Matching<'_>, cameras: &[Camera], p: DVec3) -> Sample {
+    let channels = match matching {
+        Matching::Interpolated(features) => features.channels,
+        Matching::ExactBlocks { .. } => (crate::features::NCC_BLOCK * crate::features::NCC_BLOCK) as usize,
+    };
+    let mut sum = vec![0.0f64; channels];
+    let mut f = vec![0.0f64; channels];
     let (mut squares, mut seeing, mut near_decision) = (0.0, 0usize, false);
     for (view, cam) in cameras.iter().enumerate() {
         let x = cam.world_to_camera(p);
@@ -65,8 +83,13 @@ pub fn point_cost(features: &FeatureMaps, cameras: &[Camera], p: DVec3) -> Sampl
         if margin < 0.0 {
             continue;
         }
-        let scale = DVec2::new(features.width as f64 / w, features.height as f64 / h);
-        sample_features(features, view, pix.x * scale.x - 0.5, pix.y * scale.y - 0.5, &mut f);
+        match matching {
+            Matching::Interpolated(features) => {
+                let scale = DVec2::new(features.width as f64 / w, features.height as f64 / h);
+                sample_features(features, view, pix.x * scale.x - 0.5, pix.y * scale.y - 0.5, &mut f);
+            }
+            Matching::ExactBlocks { grey } => f = block_at(grey, view, cam.width, cam.height, pix),
+        }
         for (s, v) in sum.iter_mut().zip(&f) {
             *s += v;
         }
@@ -233,7 +256,7 @@ pub fn sequence_to_one_volumes(
 /// Per-view sweep volumes around a prior depth map `[V, h_c, w_c]` (0 = none):
 /// hypothesis j of a cell lies at `prior · exp(step (j − (T−1)/2))`.
 pub fn sweep_volumes(
-    features: &FeatureMaps,
+    matching: Matching<'_>,
     cameras: &[Camera],
     prior: &[f32],
     hypotheses: usize,
@@ -247,7 +270,7 @@ pub fn sweep_volumes(
         let p = prior[view * cells + cell] as f64;
         (p > 0.0).then(|| p * (step * (j as f64 - middle)).exp())
     };
-    per_view(cameras, hypotheses, grid_width, grid_height, depth, |p| point_cost(features, cameras, p))
+    per_view(cameras, hypotheses, grid_width, grid_height, depth, |p| matching_cost(matching, cameras, p))
 }
 
 pub fn values_f32(samples: &[Sample]) -> Vec<f32> {

@@ -58,3 +58,46 @@ pub fn ncc_features(images: &[f32], views: usize, width: u32, height: u32, strid
     }
     FeatureMaps { views, width: fw, height: fh, channels: n, data }
 }
+
+/// Grey images `[V, H, W]` of planar RGB images `[V, 3, H, W]`.
+pub fn grey_images(images: &[f32], views: usize, width: u32, height: u32) -> Vec<f32> {
+    let mut out = Vec::with_capacity(views * (width * height) as usize);
+    for v in 0..views {
+        for y in 0..height {
+            for x in 0..width {
+                out.push(grey(images, v, width, height, x, y) as f32);
+            }
+        }
+    }
+    out
+}
+
+/// The NCC block feature built at a continuous image point rather than read from the
+/// stride grid: the 8x8 grey block centred on `pix` (taps at `pix + k − 3.5`, sampled
+/// bilinearly between pixel centres, clamped to the image), mean removed, normalised.
+pub fn block_at(grey: &[f32], view: usize, width: u32, height: u32, pix: glam::DVec2) -> Vec<f64> {
+    let plane = (width * height) as usize;
+    let at = |x: i64, y: i64| {
+        let (x, y) = (x.clamp(0, width as i64 - 1) as usize, y.clamp(0, height as i64 - 1) as usize);
+        grey[view * plane + y * width as usize + x] as f64
+    };
+    let n = (NCC_BLOCK * NCC_BLOCK) as usize;
+    let mut block = Vec::with_capacity(n);
+    for ky in 0..NCC_BLOCK {
+        for kx in 0..NCC_BLOCK {
+            // Continuous tap position minus the pixel-centre offset 0.5.
+            let sx = pix.x + kx as f64 - 3.5 - 0.5;
+            let sy = pix.y + ky as f64 - 3.5 - 0.5;
+            let (x0, y0) = (sx.floor(), sy.floor());
+            let (tx, ty) = (sx - x0, sy - y0);
+            let (x0, y0) = (x0 as i64, y0 as i64);
+            let top = at(x0, y0) * (1.0 - tx) + at(x0 + 1, y0) * tx;
+            let bottom = at(x0, y0 + 1) * (1.0 - tx) + at(x0 + 1, y0 + 1) * tx;
+            block.push(top * (1.0 - ty) + bottom * ty);
+        }
+    }
+    let mean = block.iter().sum::<f64>() / n as f64;
+    let norm = block.iter().map(|g| (g - mean) * (g - mean)).sum::<f64>().sqrt();
+    let scale = if norm < NCC_FLAT_NORM { 0.0 } else { 1.0 / norm };
+    block.iter().map(|g| (g - mean) * scale).collect()
+}

@@ -23,9 +23,16 @@
 //! product has a typical relative error ~sqrt(K)·6e-8 (K ≤ 1536 here: ~2e-6); ten or so
 //! such layers, LayerNorms (which rescale by 1/std), softmax and GELU compound that to
 //! ~1e-5 of the tensor's scale. The network stages are held to 1e-4 of the tensor's scale
-//! (max |value|, at least 1): a wrong formula (a transposed weight, a missing +1 in RoPE,
-//! the wrong bicubic source coordinate, eps 1e-5 vs 1e-6) gives errors of 1e-3..1, far
-//! above that. Geometry stages compare f64 results stored as f32, so 1 f32 ulp (plus the
+//! (max |value|, at least 1); measured agreement is ~1e-6. Deliberate deviations in the
+//! PyTorch side were all caught at the stage they were made in: RoPE base 10000 or its
+//! halves swapped (trunk, 4e-2..8e-2), frame/global concat order (trunk, 0.7), ray-merge
+//! concat order (merge, 0.6), cls position embedding dropped (encoder, 6e-2), tanh GELU
+//! (encoder, 1.3e-4), align_corners=False in the DPT fusion (head, 0.2), pixel centres
+//! without +0.5 (ray map, 7e-3), no L2 normalisation (matcher), u/v clamp 2.5 or z floor
+//! 0.5 d_min (frustum box). Not observable here, by construction: the RoPE position
+//! offset (+1; RoPE scores depend on position differences only, and the trunk has no
+//! special tokens) and the head LayerNorm eps 1e-5 vs 1e-6 (token variances are O(1):
+//! a ~5e-6 effect). Geometry stages compare f64 results stored as f32, so 1 f32 ulp (plus the
 //! rounding of the f32 input cameras, identical on both sides) bounds them: 2e-6 relative.
 //! Cost-volume cells whose value hangs on a discrete decision within rounding (a
 //! projection within 1e-3 px of the image border, a point within 1e-3 cells of a box
@@ -34,13 +41,13 @@
 //! features differ by the matcher's f32 rounding, 1e-5).
 
 use glam::{DMat3, DVec3};
-use s2smvs_geometry::{rebase_to_first_view, scene_scale, Camera, DepthRange, GlobalGrid, Intrinsics};
+use s2smvs_geometry::{rebase_to_first_view, scene_scale, Camera, DepthRange, Intrinsics};
 use s2smvs_network::{Config, Model, Tensor, Weights};
 use s2smvs_reference::cost_volume::{global_cost_volume, view_volumes, GlobalVolume, Sample};
 use s2smvs_reference::features::FeatureMaps;
 use s2smvs_reference::network::{
-    dpt_head, embed, encoder, forward_with_intermediates, matcher, matching_features, merge, normalise_images,
-    outputs, trunk, PatchGrid,
+    dpt_head, embed, encoder, forward_with_intermediates, matcher, matching_features, merge,
+    normalise_images, outputs, trunk, PatchGrid,
 };
 use s2smvs_reference::ray_map::ray_map;
 use std::collections::BTreeMap;
@@ -321,7 +328,8 @@ fn is_weight(name: &str) -> bool {
 }
 
 fn open_model(file: &SafetensorsFile, tag: &str) -> Model {
-    let path = std::env::temp_dir().join(format!("s2smvs-torch-fixture-{tag}-{}.safetensors", std::process::id()));
+    let path =
+        std::env::temp_dir().join(format!("s2smvs-torch-fixture-{tag}-{}.safetensors", std::process::id()));
     file.write_subset(&path, is_weight);
     let weights = Weights::open(&path);
     let _ = std::fs::remove_file(&path);
@@ -357,7 +365,11 @@ fn scene(f: &SafetensorsFile) -> Scene {
                     DVec3::new(m(&r, 0, 1), m(&r, 1, 1), m(&r, 2, 1)),
                     DVec3::new(m(&r, 0, 2), m(&r, 1, 2), m(&r, 2, 2)),
                 ),
-                translation: DVec3::new(t.data[v * 3] as f64, t.data[v * 3 + 1] as f64, t.data[v * 3 + 2] as f64),
+                translation: DVec3::new(
+                    t.data[v * 3] as f64,
+                    t.data[v * 3 + 1] as f64,
+                    t.data[v * 3 + 2] as f64,
+                ),
                 width: width as u32,
                 height: height as u32,
             }
@@ -487,7 +499,11 @@ fn reference_matches_pytorch_stage_by_stage() {
     let cells = f.f32("output.grid_cells");
     assert_eq!(g.cells.map(|c| c as f32).to_vec(), cells.data, "grid cells (G_u, G_v, G_z)");
     let (gv, gmask) = values(&global.values);
-    eprintln!("global volume: {} of {} cells near a visibility decision, excluded", excluded(&gmask), gmask.len());
+    eprintln!(
+        "global volume: {} of {} cells near a visibility decision, excluded",
+        excluded(&gmask),
+        gmask.len()
+    );
     compare("global_volume (isolated)", &gv, &f.f32("output.global_volume"), COST_ISOLATED, Some(&gmask));
     let global_e2e = global_cost_volume(&maps, cams, &range, t).unwrap();
     assert_eq!(global_e2e.grid, global.grid);
@@ -498,7 +514,7 @@ fn reference_matches_pytorch_stage_by_stage() {
     // reference's own (end to end).
     let (hc, wc) = (2 * h / cfg.patch, 2 * w / cfg.patch);
     let torch_global = GlobalVolume {
-        grid: GlobalGrid { ..global.grid },
+        grid: global.grid,
         values: f
             .f32("output.global_volume")
             .data
@@ -543,7 +559,13 @@ fn reference_matches_pytorch_stage_by_stage() {
     // End to end: the reference's own forward from the images.
     let (out, inter) = forward_with_intermediates(&model, &sc.images.data, cams, &range).unwrap();
     assert!((inter.scene_scale - scale).abs() <= 1e-12 * scale);
-    compare("encoder_tokens (end to end)", &inter.encoder_tokens.data, &f.f32("output.encoder_tokens"), NET, None);
+    compare(
+        "encoder_tokens (end to end)",
+        &inter.encoder_tokens.data,
+        &f.f32("output.encoder_tokens"),
+        NET,
+        None,
+    );
     let (_, vmask_e2e) = values(&view_volumes(&global_e2e, cams, &range, t, wc as u32, hc as u32));
     compare(
         "view_volumes (end to end)",
@@ -566,7 +588,13 @@ fn reference_matches_pytorch_stage_by_stage() {
     compare("points_head (end to end)", &out.points_head, &f.f32("output.points_head"), NET, None);
     let conf = f.f32("output.confidence");
     let ratio: Vec<f32> = out.confidence.iter().zip(&conf.data).map(|(g, w)| g / w).collect();
-    compare("confidence/torch (end to end)", &ratio, &Tensor::new(conf.shape.clone(), vec![1.0; conf.numel()]), 1e-3, None);
+    compare(
+        "confidence/torch (end to end)",
+        &ratio,
+        &Tensor::new(conf.shape.clone(), vec![1.0; conf.numel()]),
+        1e-3,
+        None,
+    );
 }
 
 fn bf16_round(x: f32) -> f32 {
@@ -583,10 +611,15 @@ fn bf16_da2_weights_widen_to_the_rounded_f32_weights_and_give_pytorch_depth() {
     assert!(bf.tensors.keys().any(|k| k.starts_with("pretrained.")), "DA2 prefix expected");
     assert!(bf.tensors.contains_key("pretrained.mask_token"));
     assert!(bf.tensors.contains_key("matcher.bn1.num_batches_tracked"));
-    assert!(bf.tensors.iter().filter(|(k, _)| is_weight(k)).all(|(k, t)| t.dtype == "BF16" || k.ends_with("num_batches_tracked")));
+    assert!(bf
+        .tensors
+        .iter()
+        .filter(|(k, _)| is_weight(k))
+        .all(|(k, t)| t.dtype == "BF16" || k.ends_with("num_batches_tracked")));
 
     // The loader widens BF16 exactly: every weight equals the BF16 rounding of the F32 one.
-    let path = std::env::temp_dir().join(format!("s2smvs-torch-fixture-bf16w-{}.safetensors", std::process::id()));
+    let path =
+        std::env::temp_dir().join(format!("s2smvs-torch-fixture-bf16w-{}.safetensors", std::process::id()));
     bf.write_subset(&path, is_weight);
     let weights = Weights::open(&path);
     let _ = std::fs::remove_file(&path);

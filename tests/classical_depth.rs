@@ -1,0 +1,68 @@
+//! The classical mode end to end on scenes with known answers.
+
+use s2smvs::classical::{Classical, ClassicalSettings, Views, VolumeSource};
+use s2smvs::Gpu;
+use s2smvs_geometry::DepthRange;
+use s2smvs_tests::{fronto_parallel_rig, render_plane};
+
+const PLANE_DEPTH: f64 = 4.0;
+
+/// Share of `depth` values within `tolerance` (in log depth) of the plane.
+fn share_near_plane(depth: &[f32], tolerance: f64) -> f64 {
+    let near =
+        depth.iter().filter(|d| **d > 0.0 && ((**d as f64) / PLANE_DEPTH).ln().abs() <= tolerance).count();
+    near as f64 / depth.len() as f64
+}
+
+/// A fronto-parallel textured plane seen by 4 cameras (baselines 8-11% of its depth).
+///
+/// Stage 1 alone (MODEL.md §3-§4, 64 bins of 7.5%) is biased by its stride-4 features:
+/// a source view's feature is interpolated between 8x8 blocks 4 px apart, and the
+/// interpolated vector correlates best where the projection falls on a block, up to
+/// 2 px of disparity (about 15% of depth at this small size) from the truth. Measured:
+/// 75% of cells within one bin, 89% within two. The default stages (two sweeps with
+/// exact blocks around the median-filtered stage-1 depth) put 95% of pixels within
+/// one bin of the default 128 (3.7%) and 88% within 1%; the misses are image borders
+/// that fewer views see.
+#[test]
+fn fronto_parallel_plane_comes_out_at_its_depth() {
+    let gpu = Gpu::new().expect("GPU adapter");
+    let classical = Classical::new(&gpu).unwrap();
+    let (w, h) = (160, 120);
+    let cams = fronto_parallel_rig(4, w, h);
+    let images = render_plane(&cams, PLANE_DEPTH);
+    let views = Views { images: &images, cameras: &cams };
+    let range = DepthRange::from_baselines(&cams).unwrap();
+
+    let settings = ClassicalSettings { hypotheses: 64, ..ClassicalSettings::first_stage_only() };
+    let (cells, _) =
+        classical.first_stage_cells(&gpu, &views, range, &settings, VolumeSource::Global).unwrap();
+    let depth: Vec<f32> = gpu.read(&cells.depth).unwrap();
+    let bin = range.log_span() / 63.0;
+    let (one, two) = (share_near_plane(&depth, bin), share_near_plane(&depth, 2.0 * bin));
+    println!(
+        "stage 1: {:.1}% of cells within one bin ({:.1}%), {:.1}% within two",
+        100.0 * one,
+        100.0 * bin,
+        100.0 * two
+    );
+    assert!(one >= 0.65 && two >= 0.8, "stage 1: {one:.3} within one bin, {two:.3} within two");
+
+    let settings = ClassicalSettings::default();
+    let full = classical.reconstruct(&gpu, &views, range, &settings).unwrap();
+    let maps = full.read(&gpu).unwrap();
+    let bin = range.log_span() / (settings.hypotheses - 1) as f64;
+    let (in_bin, in_percent) = (share_near_plane(&maps.depth, bin), share_near_plane(&maps.depth, 0.01));
+    println!(
+        "all stages: {:.1}% of pixels within one bin ({:.1}%), {:.1}% within 1%",
+        100.0 * in_bin,
+        100.0 * bin,
+        100.0 * in_percent
+    );
+    println!("{:?}", full.report);
+    assert!(in_bin >= 0.92, "all stages: {in_bin:.3} within one bin");
+    assert!(in_percent >= 0.85, "all stages: {in_percent:.3} within 1%");
+    // Point maps: the z of view 0's points is its depth.
+    let i = 60 * 160 + 80;
+    assert!(maps.depth[i] > 0.0 && (maps.points[3 * i + 2] - maps.depth[i]).abs() < 1e-4 * maps.depth[i]);
+}
