@@ -10,7 +10,7 @@
 //                              prior is 0 (invalid); output [V, T, h, w].
 // The per-view entries cover views first_view .. first_view + V - 1 (chunks that fit a
 // binding) and write their output from index 0.
-// With exact_blocks set (refine only), a view's feature at its projection y is not
+// With EXACT_BLOCKS (refine only), a view's feature at its projection y is not
 // interpolated between stored stride-S blocks but built there: the 8x8 grey block
 // centred on y, sampled bilinearly (all 64 taps share one set of weights, so a 9x9
 // pixel window serves them), mean removed, L2-normalised. Interpolating stored blocks
@@ -36,8 +36,8 @@ struct Params {
     cell: vec4<f32>,     // cell size along u, v, log z
     first_view: u32,
     sweep_step: f32,     // log-depth step of refine_cost_volume
-    exact_blocks: u32,
     _pad0: u32,
+    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
@@ -53,7 +53,15 @@ struct Params {
 
 const VEC4S: u32 = 16u;
 
+// Pipeline constants: PAGED when the features span more than one page (otherwise the
+// page switch folds away), EXACT_BLOCKS for the exact-block sweep.
+override PAGED: bool = true;
+override EXACT_BLOCKS: bool = false;
+
 fn feature(page: u32, index: u32) -> vec4<f32> {
+    if (!PAGED) {
+        return page0[index];
+    }
     switch page {
         case 0u: { return page0[index]; }
         case 1u: { return page1[index]; }
@@ -144,7 +152,7 @@ fn cost(p: vec3<f32>) -> f32 {
         if (any(pix < vec2<f32>(0.0)) || any(pix > cam.size.xy)) {
             continue;
         }
-        if (params.exact_blocks != 0u) {
+        if (EXACT_BLOCKS) {
             exact_block(v, pix, cam.size.xy, &value);
         } else {
             let f = pix * vec2<f32>(f32(params.feature_width), f32(params.feature_height)) / cam.size.xy - 0.5;

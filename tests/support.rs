@@ -68,3 +68,15 @@ pub fn render_plane(cameras: &[Camera], depth: f64) -> Vec<f32> {
     }
     out
 }
+
+/// Planar RGB `[V, 3, H, W]` in [0, 1] and the rebased cameras of a synthetic scene.
+pub fn scene_views(scene: &s2smvs_scene::SyntheticScene) -> (Vec<f32>, Vec<Camera>) {
+    let mut images = Vec::new();
+    for view in &scene.views {
+        for c in 0..3 {
+            images.extend(view.image.pixels().map(|p| p.0[c] as f32 / 255.0));
+        }
+    }
+    let cameras: Vec<Camera> = scene.views.iter().map(|v| v.camera).collect();
+    (images, rebase_to_first_view(&cameras))
+}

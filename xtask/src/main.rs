@@ -1,1 +1,62 @@
-fn main(){}
+//! `cargo xtask <task>`: benchmarks (figures printed, never asserted) and tools.
+
+mod bench_classical;
+
+use std::process::ExitCode;
+
+const USAGE: &str = "usage: cargo xtask <task>
+
+tasks:
+  bench [--views N] [--size HxW] [--hypotheses T]
+        global cost volume vs sequence-to-one volumes (default 8 views, 476x644, T = 128)
+  init-weights --config tiny|base --seed N --out FILE
+        deterministic random S2S-MVS weights (safetensors, MODEL.md §6)";
+
+fn main() -> ExitCode {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let result = match args.first().map(String::as_str) {
+        Some("bench") => bench_classical::run(&args[1..]),
+        Some("init-weights") => init_weights(&args[1..]),
+        Some("-h" | "--help") => {
+            println!("{USAGE}");
+            Ok(())
+        }
+        _ => Err(USAGE.to_string()),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(message) => {
+            eprintln!("{message}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Value of `--name` in `args`, if given.
+pub fn flag<'a>(args: &'a [String], name: &str) -> Result<Option<&'a str>, String> {
+    match args.iter().position(|a| a == name) {
+        None => Ok(None),
+        Some(i) => args.get(i + 1).map(|v| Some(v.as_str())).ok_or_else(|| format!("{name} needs a value")),
+    }
+}
+
+/// `HxW` as (height, width).
+pub fn size(text: &str) -> Result<(u32, u32), String> {
+    let (h, w) = text.split_once('x').ok_or_else(|| format!("size `{text}` is not HxW"))?;
+    let parse = |v: &str| v.parse::<u32>().map_err(|_| format!("size `{text}` is not HxW"));
+    Ok((parse(h)?, parse(w)?))
+}
+
+fn init_weights(args: &[String]) -> Result<(), String> {
+    let config = match flag(args, "--config")? {
+        Some("tiny") => s2smvs_network::Config::tiny(),
+        Some("base") => s2smvs_network::Config::base(),
+        other => return Err(format!("--config must be tiny or base, got {other:?}")),
+    };
+    let seed = flag(args, "--seed")?.unwrap_or("0").parse::<u64>().map_err(|e| format!("--seed: {e}"))?;
+    let out = flag(args, "--out")?.ok_or("--out FILE is required")?;
+    let tensors = s2smvs_network::init_weights(&config, seed);
+    s2smvs_network::save_safetensors(std::path::Path::new(out), &config, &tensors).map_err(|e| e.to_string())?;
+    println!("wrote {} tensors to {out}", tensors.len());
+    Ok(())
+}

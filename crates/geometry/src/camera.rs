@@ -116,10 +116,13 @@ impl Camera {
 /// Re-expresses every pose in view 0's camera frame (MODEL.md §0), so view 0 becomes
 /// `R = I, t = 0`.
 pub fn rebase_to_first_view(cameras: &[Camera]) -> Vec<Camera> {
-    match cameras.first() {
-        None => Vec::new(),
-        Some(first) => cameras.iter().map(|c| c.relative_to(first)).collect(),
-    }
+    let Some(first) = cameras.first() else { return Vec::new() };
+    let mut rebased: Vec<Camera> = cameras.iter().map(|c| c.relative_to(first)).collect();
+    // R R_refᵀ of view 0 is the identity only up to rounding; make it exact, since
+    // consumers check for it.
+    rebased[0].rotation = DMat3::IDENTITY;
+    rebased[0].translation = DVec3::ZERO;
+    rebased
 }
 
 /// A camera as the kernels read it: column-major 3x3 matrices padded to vec4 columns

@@ -1,7 +1,7 @@
 //! The multi-view cost at global-grid cells and at per-view ray samples
 //! (`shaders/global_cost_volume.wgsl`).
 
-use crate::Shader;
+use crate::{Shader, Variant};
 use bytemuck::{Pod, Zeroable};
 use s2smvs_geometry::GlobalGrid;
 use s2smvs_runtime::{Gpu, GpuError, PagedTensor, Tensor};
@@ -21,8 +21,7 @@ pub struct CostParams {
     pub cell: [f32; 4],
     pub first_view: u32,
     pub sweep_step: f32,
-    pub exact_blocks: u32,
-    pub _pad: u32,
+    pub _pad: [u32; 2],
 }
 
 /// Matching features on the GPU: pixel-major `[V, h, w, 64]`, paged by views.
@@ -45,8 +44,17 @@ impl GpuFeatures {
             cell: [0.0; 4],
             first_view: 0,
             sweep_step: 0.0,
-            exact_blocks: 0,
-            _pad: 0,
+            _pad: [0; 2],
+        }
+    }
+
+    /// The pipeline label for this paging: the one-page variants skip the page switch.
+    fn variant(&self, base: &'static str) -> &'static str {
+        match (self.tensor.pages.len() > 1, base) {
+            (false, b) => b,
+            (true, "global") => "global paged",
+            (true, "sequence-to-one") => "sequence-to-one paged",
+            (true, _) => "refine paged",
         }
     }
 
@@ -68,8 +76,19 @@ pub struct MultiViewCost {
 
 impl MultiViewCost {
     pub fn new(gpu: &Gpu) -> Result<Self, GpuError> {
-        let entries = ["global_cost_volume", "sequence_to_one_cost_volume", "refine_cost_volume"];
-        Ok(MultiViewCost { shader: Shader::new(gpu, "global_cost_volume.wgsl", &entries)? })
+        const ONE_PAGE: &[(&str, f64)] = &[("PAGED", 0.0)];
+        const PAGED: &[(&str, f64)] = &[("PAGED", 1.0)];
+        let variant = |label, entry, constants| Variant { label, entry, constants };
+        let variants = [
+            variant("global", "global_cost_volume", ONE_PAGE),
+            variant("global paged", "global_cost_volume", PAGED),
+            variant("sequence-to-one", "sequence_to_one_cost_volume", ONE_PAGE),
+            variant("sequence-to-one paged", "sequence_to_one_cost_volume", PAGED),
+            variant("refine", "refine_cost_volume", ONE_PAGE),
+            variant("refine paged", "refine_cost_volume", PAGED),
+            variant("refine exact", "refine_cost_volume", &[("PAGED", 0.0), ("EXACT_BLOCKS", 1.0)]),
+        ];
+        Ok(MultiViewCost { shader: Shader::with_variants(gpu, "global_cost_volume.wgsl", &variants)? })
     }
 
     /// Costs `[G_z, G_v, G_u]` at the cell centres of `grid`.
@@ -92,7 +111,7 @@ impl MultiViewCost {
         let mut bindings =
             vec![(0, params.as_entire_binding()), (1, cameras.binding()), (7, costs.binding())];
         bindings.extend(features.page_bindings(None));
-        self.shader.dispatch(gpu, pass, "global_cost_volume", &bindings, count as u64);
+        self.shader.dispatch(gpu, pass, features.variant("global"), &bindings, count as u64);
     }
 
     /// Sequence-to-one volumes `[views.len(), T, h, w]`: each view of `views` as the
@@ -121,7 +140,7 @@ impl MultiViewCost {
             (7, costs.binding()),
         ];
         bindings.extend(features.page_bindings(None));
-        self.shader.dispatch(gpu, pass, "sequence_to_one_cost_volume", &bindings, count as u64);
+        self.shader.dispatch(gpu, pass, features.variant("sequence-to-one"), &bindings, count as u64);
     }
 
     /// Sweep volumes `[views.len(), T, h, w]` around `prior` (cell depth `[all V, h, w]`,
@@ -147,7 +166,6 @@ impl MultiViewCost {
         let mut p = features.params([cells.0, cells.1, hypotheses, count]);
         p.first_view = views.start;
         p.sweep_step = step;
-        p.exact_blocks = grey.is_some() as u32;
         let params = gpu.uniform("refine_cost_volume", &p);
         let mut bindings = vec![
             (0, params.as_entire_binding()),
@@ -156,7 +174,8 @@ impl MultiViewCost {
             (8, prior.binding()),
         ];
         bindings.extend(features.page_bindings(grey));
-        self.shader.dispatch(gpu, pass, "refine_cost_volume", &bindings, count as u64);
+        let label = if grey.is_some() { "refine exact" } else { features.variant("refine") };
+        self.shader.dispatch(gpu, pass, label, &bindings, count as u64);
     }
 }
 

@@ -23,6 +23,13 @@ pub const SOURCES: &[(&str, &str)] = &[
 /// Threads per workgroup of every 1D kernel (`WORKGROUP` in common.wgsl).
 pub const WORKGROUP: u64 = 64;
 
+/// One pipeline of a kernel family: `entry` with its `override` constants set.
+pub struct Variant {
+    pub label: &'static str,
+    pub entry: &'static str,
+    pub constants: &'static [(&'static str, f64)],
+}
+
 /// One kernel family compiled on a device: its entry points as compute pipelines
 /// whose bind group layouts are derived from the shader.
 pub struct Shader {
@@ -37,23 +44,34 @@ impl Shader {
     }
 
     pub fn new(gpu: &Gpu, file: &str, entries: &[&'static str]) -> Result<Shader, GpuError> {
+        let variants: Vec<Variant> = entries.iter().map(|e| Variant { label: e, entry: e, constants: &[] }).collect();
+        Self::with_variants(gpu, file, &variants)
+    }
+
+    /// Pipelines of entry points specialised by WGSL `override` constants, each
+    /// dispatched by its label: the compiler folds the constants, so a branch not
+    /// taken costs neither time nor registers.
+    pub fn with_variants(gpu: &Gpu, file: &str, variants: &[Variant]) -> Result<Shader, GpuError> {
         gpu.checked(file, || {
             let module = gpu.device.create_shader_module(wgpu::ShaderModuleDescriptor {
                 label: Some(file),
                 source: wgpu::ShaderSource::Wgsl(Self::source(file).into()),
             });
-            let pipelines = entries
+            let pipelines = variants
                 .iter()
-                .map(|entry| {
+                .map(|v| {
                     let pipeline = gpu.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                        label: Some(entry),
+                        label: Some(v.label),
                         layout: None,
                         module: &module,
-                        entry_point: Some(entry),
-                        compilation_options: Default::default(),
+                        entry_point: Some(v.entry),
+                        compilation_options: wgpu::PipelineCompilationOptions {
+                            constants: v.constants,
+                            ..Default::default()
+                        },
                         cache: None,
                     });
-                    (*entry, pipeline)
+                    (v.label, pipeline)
                 })
                 .collect();
             Shader { pipelines }
@@ -64,7 +82,7 @@ impl Shader {
         &self.pipelines.iter().find(|(name, _)| *name == entry).expect("entry compiled in Shader::new").1
     }
 
-    /// Binds `resources` (binding index, resource) for `entry` and dispatches one
+    /// Binds `resources` (binding index, resource) for the pipeline labelled `entry` and dispatches one
     /// thread per item of `threads`, folding the grid past the per-dimension limit.
     pub fn dispatch(
         &self,
