@@ -6,12 +6,17 @@
 //                     C[j*]; depth 0 where confidence < min_confidence. For a sweep
 //                     around a prior (sweep_step > 0) the range is per cell:
 //                     log d_min = log prior - sweep_step (T-1)/2, log_span = sweep_step (T-1),
-//                     and depth is 0 where the prior is. The volumes hold views
+//                     and depth is 0 where the prior is; with keep_prior, a cell below
+//                     min_confidence keeps the prior's depth instead of becoming
+//                     invalid (a refinement that finds nothing better). The volumes hold views
 //                     first_view .. first_view + V - 1; the cell maps hold all views.
 //                     One thread per (view, cell).
 // upsample_log_depth: [V, h, w] -> [V, H, W] at pixel centres (align_corners = false,
 //                     taps clamped): depth bilinear in log depth over the valid taps,
 //                     invalid where the nearest tap is; confidence plainly bilinear.
+//                     With edge_log_threshold > 0 only taps within that log-depth
+//                     distance of the nearest tap count, so that depth edges are not
+//                     blended into depths that lie on neither surface.
 //                     One thread per (view, full-size pixel).
 // consistency_filter: keeps a pixel of depth [V,H,W] when at least min_views other views
 //                     confirm it: its point lands in view j on a pixel whose own point,
@@ -40,6 +45,10 @@ struct Params {
     first_view: u32,
     sweep_step: f32,
     median_radius: u32,
+    edge_log_threshold: f32,
+    keep_prior: u32,
+    _pad0: u32,
+    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
@@ -95,13 +104,17 @@ fn winner_take_all(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
     var log_min_depth = params.log_min_depth;
     var log_span = params.log_span;
     var valid = best_cost >= params.min_confidence;
+    var fallback = 0.0;
     if (params.sweep_step > 0.0) {
         let p = prior[out];
+        if (params.keep_prior != 0u) {
+            fallback = p;
+        }
         valid = valid && p > 0.0;
         log_span = params.sweep_step * f32(params.hypotheses - 1u);
         log_min_depth = log(max(p, 1e-30)) - 0.5 * log_span;
     }
-    cell_depth[out] = select(0.0, exp(log_min_depth + log_span * t), valid);
+    cell_depth[out] = select(fallback, exp(log_min_depth + log_span * t), valid);
     cell_confidence[out] = best_cost;
 }
 
@@ -134,19 +147,21 @@ fn upsample_log_depth(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     let index = array<u32, 4>(base + ty.i0 * params.width + tx.i0, base + ty.i0 * params.width + tx.i1,
                               base + ty.i1 * params.width + tx.i0, base + ty.i1 * params.width + tx.i1);
     let weight = array<f32, 4>((1.0 - tx.t) * (1.0 - ty.t), tx.t * (1.0 - ty.t), (1.0 - tx.t) * ty.t, tx.t * ty.t);
+    let nearest = cell_depth[index[select(0u, 1u, tx.t >= 0.5) + select(0u, 2u, ty.t >= 0.5)]];
+    let log_nearest = log(max(nearest, 1e-30));
     var log_sum = 0.0;
     var valid_weight = 0.0;
     var conf = 0.0;
     for (var k = 0; k < 4; k++) {
         let d = cell_depth[index[k]];
-        if (d > 0.0) {
+        let same_surface = params.edge_log_threshold <= 0.0 || abs(log(max(d, 1e-30)) - log_nearest) <= params.edge_log_threshold;
+        if (d > 0.0 && same_surface) {
             log_sum += weight[k] * log(d);
             valid_weight += weight[k];
         }
         conf += weight[k] * cell_confidence[index[k]];
     }
-    let nearest = index[select(0u, 1u, tx.t >= 0.5) + select(0u, 2u, ty.t >= 0.5)];
-    depth[i] = select(0.0, exp(log_sum / valid_weight), cell_depth[nearest] > 0.0);
+    depth[i] = select(0.0, exp(log_sum / valid_weight), nearest > 0.0);
     confidence[i] = conf;
 }
 

@@ -23,6 +23,12 @@ pub struct ClassicalParams {
     pub sweep_step: f32,
     /// Window radius of `median_filter` (at most 2).
     pub median_radius: u32,
+    /// `upsample`: taps further than this in log depth from the nearest tap are left
+    /// out (0: plain bilinear).
+    pub edge_log_threshold: f32,
+    /// `winner_take_all` of a sweep: cells below the threshold keep the prior's depth.
+    pub keep_prior: u32,
+    pub _pad: [u32; 2],
 }
 
 impl ClassicalParams {
@@ -48,6 +54,9 @@ impl ClassicalParams {
             first_view: 0,
             sweep_step: 0.0,
             median_radius: 1,
+            edge_log_threshold: 0.0,
+            keep_prior: 0,
+            _pad: [0; 2],
         }
     }
 
@@ -232,9 +241,17 @@ mod tests {
             0.0,
         );
         assert!(expected.depth.iter().any(|d| *d == 0.0) && expected.depth.iter().any(|d| *d > 0.0));
-        let up = reference::upsample(&expected, views, w, h, full_w, full_h);
+        let up = reference::upsample(&expected, views, (w, h), (full_w, full_h), None);
         assert_close("depth", &gpu.read::<f32>(&depth).unwrap(), &up.depth, 0.0, 2e-5);
         assert_close("confidence", &gpu.read::<f32>(&confidence).unwrap(), &up.confidence, 1e-6, 1e-5);
+        // Edge-aware: the cells' depths span 0.7-45, so a threshold of 0.5 in log depth
+        // leaves many taps out.
+        let edge = ClassicalParams { edge_log_threshold: 0.5, ..p };
+        run(gpu, |pass| {
+            kernel.upsample(gpu, pass, &edge, &cell_depth, &cell_confidence, &depth, &confidence)
+        });
+        let up = reference::upsample(&expected, views, (w, h), (full_w, full_h), Some(0.5));
+        assert_close("edge-aware depth", &gpu.read::<f32>(&depth).unwrap(), &up.depth, 0.0, 2e-5);
     }
 }
 
@@ -256,26 +273,29 @@ mod sweep_and_consistency_tests {
             (0..views * cells).map(|i| if i % 5 == 0 { 0.0 } else { 1.0 + i as f32 * 0.01 }).collect();
         let step = 0.01;
         let range = s2smvs_geometry::DepthRange::new(1.0, 2.0).unwrap();
-        let all = ClassicalParams {
+        let base = ClassicalParams {
             sweep_step: step,
             ..ClassicalParams::new(2, t as u32, (w, h), (w, h), &range, 0.3)
         };
         let volumes = gpu.upload("volumes", &input[cells * t..]).unwrap();
         let prior_gpu = gpu.upload("prior", &prior).unwrap();
-        let cell_depth = gpu.zeros("cell depth", 4 * all.cells()).unwrap();
-        let cell_confidence = gpu.zeros("cell confidence", 4 * all.cells()).unwrap();
+        let cell_depth = gpu.zeros("cell depth", 4 * base.cells()).unwrap();
+        let cell_confidence = gpu.zeros("cell confidence", 4 * base.cells()).unwrap();
         let first = gpu.upload("volumes", &input[..cells * t]).unwrap();
-        // The volumes of view 1 alone, then of view 0, as separate chunks.
-        run(gpu, |pass| {
-            let p1 = all.for_views(1, 1);
-            kernel.winner_take_all(gpu, pass, &p1, &volumes, &prior_gpu, &cell_depth, &cell_confidence);
-            let p0 = all.for_views(0, 1);
-            kernel.winner_take_all(gpu, pass, &p0, &first, &prior_gpu, &cell_depth, &cell_confidence);
-        });
-        let placement = reference::Hypotheses::Sweep { prior: &prior, step: step as f64 };
-        let expected = reference::winner_take_all(&input, views, t, cells, placement, 0.3);
-        assert_close("sweep depth", &gpu.read::<f32>(&cell_depth).unwrap(), &expected.depth, 0.0, 1e-5);
-        assert!(expected.depth.iter().filter(|d| **d > 0.0).count() > cells / 2);
+        for keep_prior in [false, true] {
+            let all = ClassicalParams { keep_prior: keep_prior as u32, ..base };
+            // The volumes of view 1 alone, then of view 0, as separate chunks.
+            run(gpu, |pass| {
+                let p1 = all.for_views(1, 1);
+                kernel.winner_take_all(gpu, pass, &p1, &volumes, &prior_gpu, &cell_depth, &cell_confidence);
+                let p0 = all.for_views(0, 1);
+                kernel.winner_take_all(gpu, pass, &p0, &first, &prior_gpu, &cell_depth, &cell_confidence);
+            });
+            let placement = reference::Hypotheses::Sweep { prior: &prior, step: step as f64, keep_prior };
+            let expected = reference::winner_take_all(&input, views, t, cells, placement, 0.3);
+            assert_close("sweep depth", &gpu.read::<f32>(&cell_depth).unwrap(), &expected.depth, 0.0, 1e-5);
+            assert!(expected.depth.iter().filter(|d| **d > 0.0).count() > cells / 2);
+        }
     }
 
     #[test]

@@ -37,8 +37,9 @@ pub enum Hypotheses<'a> {
     /// The log-spaced hypotheses of a depth range, the same for every cell.
     Range(&'a DepthRange),
     /// A sweep around a prior depth per cell `[V, h, w]` (0 = none): hypothesis j at
-    /// `prior · exp(step (j − (T−1)/2))`.
-    Sweep { prior: &'a [f32], step: f64 },
+    /// `prior · exp(step (j − (T−1)/2))`; with `keep_prior` a cell below the confidence
+    /// threshold keeps the prior's depth.
+    Sweep { prior: &'a [f32], step: f64, keep_prior: bool },
 }
 
 /// Winner-take-all over volumes `[V, T, h, w]`: depth at the refined index ĵ (for a
@@ -61,13 +62,15 @@ pub fn winner_take_all(
                 *c = volumes[(v * hypotheses + j) * cells + cell];
             }
             let (index, conf) = best_hypothesis(&column);
-            let d = match placement {
-                Hypotheses::Range(range) => range.depth_at(index, hypotheses),
-                Hypotheses::Sweep { prior, step } => {
-                    prior[v * cells + cell] as f64 * (step * (index - 0.5 * (hypotheses as f64 - 1.0))).exp()
+            let (d, fallback) = match placement {
+                Hypotheses::Range(range) => (range.depth_at(index, hypotheses), 0.0),
+                Hypotheses::Sweep { prior, step, keep_prior } => {
+                    let p = prior[v * cells + cell];
+                    let d = p as f64 * (step * (index - 0.5 * (hypotheses as f64 - 1.0))).exp();
+                    (d, if keep_prior { p } else { 0.0 })
                 }
             };
-            depth.push(if conf >= min_confidence && d > 0.0 { d as f32 } else { 0.0 });
+            depth.push(if conf >= min_confidence && d > 0.0 { d as f32 } else { fallback });
             confidence.push(conf);
         }
     }
@@ -76,9 +79,16 @@ pub fn winner_take_all(
 
 /// Upsamples low-resolution maps `[V, h, w]` to `[V, H, W]` on pixel centres
 /// (align_corners = false, taps clamped): depth bilinearly in log depth over the valid
-/// taps (weights renormalised), invalid where the nearest tap is invalid; confidence
-/// plainly bilinear.
-pub fn upsample(cells: &CellDepth, views: usize, w: u32, h: u32, width: u32, height: u32) -> CellDepth {
+/// taps (weights renormalised) — with `edge_log_threshold`, only over those within that
+/// log-depth distance of the nearest tap —, invalid where the nearest tap is invalid;
+/// confidence plainly bilinear.
+pub fn upsample(
+    cells: &CellDepth,
+    views: usize,
+    (w, h): (u32, u32),
+    (width, height): (u32, u32),
+    edge_log_threshold: Option<f64>,
+) -> CellDepth {
     let mut depth = Vec::with_capacity(views * (width * height) as usize);
     let mut confidence = Vec::with_capacity(depth.capacity());
     let axis = |i: u32, from: u32, to: u32| {
@@ -102,10 +112,12 @@ pub fn upsample(cells: &CellDepth, views: usize, w: u32, h: u32, width: u32, hei
                 ];
                 let at = |yy: usize, xx: usize| base + yy * w as usize + xx;
                 let nearest = at(if ty < 0.5 { y0 } else { y1 }, if tx < 0.5 { x0 } else { x1 });
+                let log_nearest = (cells.depth[nearest] as f64).max(1e-30).ln();
                 let (mut log_sum, mut weight, mut conf) = (0.0f64, 0.0f64, 0.0f64);
                 for (yy, xx, wgt) in taps {
                     let d = cells.depth[at(yy, xx)] as f64;
-                    if d > 0.0 {
+                    let same_surface = edge_log_threshold.is_none_or(|t| (d.max(1e-30).ln() - log_nearest).abs() <= t);
+                    if d > 0.0 && same_surface {
                         log_sum += wgt * d.ln();
                         weight += wgt;
                     }

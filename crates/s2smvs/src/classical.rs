@@ -45,6 +45,9 @@ pub struct Sweep {
     /// bias (about half a block spacing of disparity, 5-10% of depth at typical
     /// baselines).
     pub half_width: f64,
+    /// Cells the sweep cannot confirm keep the prior's depth (for narrow refining
+    /// sweeps) instead of becoming invalid (for wide ones, whose prior may be an outlier).
+    pub keep_prior: bool,
 }
 
 /// The consistency filter of stage 4.
@@ -61,6 +64,9 @@ pub struct ClassicalSettings {
     pub hypotheses: usize,
     /// Cells whose best cost (a mean NCC) is below this are invalid.
     pub min_confidence: f32,
+    /// Final upsampling leaves out taps further than this in log depth from the
+    /// nearest one (None: plain bilinear in log depth, as MODEL.md §4).
+    pub edge_log_threshold: Option<f32>,
     pub range_refinement: bool,
     /// Sweeps applied in order, each around the depth the previous stage left.
     pub sweeps: Vec<Sweep>,
@@ -81,12 +87,14 @@ impl Default for ClassicalSettings {
         ClassicalSettings {
             hypotheses: 128,
             min_confidence: 0.1,
+            // 5%: well above the sweeps' errors, well below real depth edges.
+            edge_log_threshold: Some(0.05),
             range_refinement: false,
             sweeps: vec![
-                // Wide enough for stage 1's bias and most of its outliers, 1.1% steps.
-                Sweep { prior_median_radius: 2, stride: 4, hypotheses: 48, half_width: 0.26 },
-                // Half resolution, 0.5% steps around that.
-                Sweep { prior_median_radius: 1, stride: 2, hypotheses: 13, half_width: 0.03 },
+                // Wide enough for stage 1's bias and most of its outliers, 1.7% steps.
+                Sweep { prior_median_radius: 2, stride: 4, hypotheses: 32, half_width: 0.26, keep_prior: false },
+                // Half resolution, 0.6% steps around that.
+                Sweep { prior_median_radius: 1, stride: 2, hypotheses: 9, half_width: 0.025, keep_prior: true },
             ],
             consistency: None,
             timed: true,
@@ -97,7 +105,13 @@ impl Default for ClassicalSettings {
 impl ClassicalSettings {
     /// MODEL.md §3-§4 alone: one global pass, winner-take-all, upsampling.
     pub fn first_stage_only() -> Self {
-        ClassicalSettings { range_refinement: false, sweeps: vec![], consistency: None, ..Default::default() }
+        ClassicalSettings {
+            range_refinement: false,
+            sweeps: vec![],
+            consistency: None,
+            edge_log_threshold: None,
+            ..Default::default()
+        }
     }
 }
 
@@ -271,7 +285,7 @@ impl Classical {
         for sweep in &settings.sweeps {
             cells = self.sweep(&mut run, &cells, sweep, settings.min_confidence)?;
         }
-        self.finish(run, &cells, settings.consistency.as_ref())
+        self.finish(run, &cells, settings)
     }
 
     /// Stage 1 alone at cell resolution, from the global volume or the sequence-to-one
@@ -483,6 +497,7 @@ impl Classical {
         let volumes = gpu.zeros("sweep volumes", per_view * chunks[0].len() as u64)?;
         let wta = ClassicalParams {
             sweep_step: step,
+            keep_prior: sweep.keep_prior as u32,
             ..ClassicalParams::new(
                 run.views,
                 t,
@@ -528,30 +543,28 @@ impl Classical {
     }
 
     /// Upsampling to full size, stage 4, and point maps.
-    fn finish(
-        &self,
-        mut run: Pipeline<'_>,
-        cells: &CellMaps,
-        consistency: Option<&Consistency>,
-    ) -> Result<DepthMaps, EngineError> {
+    fn finish(&self, mut run: Pipeline<'_>, cells: &CellMaps, settings: &ClassicalSettings) -> Result<DepthMaps, EngineError> {
         let gpu = run.schedule.gpu();
         let pixels = (run.views * run.width * run.height) as u64;
         let unused_range = DepthRange { min: 1.0, max: 2.0 };
-        let p = ClassicalParams::new(
-            run.views,
-            1,
-            (cells.grid.width, cells.grid.height),
-            (run.width, run.height),
-            &unused_range,
-            0.0,
-        );
+        let p = ClassicalParams {
+            edge_log_threshold: settings.edge_log_threshold.unwrap_or(0.0),
+            ..ClassicalParams::new(
+                run.views,
+                1,
+                (cells.grid.width, cells.grid.height),
+                (run.width, run.height),
+                &unused_range,
+                0.0,
+            )
+        };
         let mut depth = gpu.zeros("depth", 4 * pixels)?;
         let confidence = gpu.zeros("confidence", 4 * pixels)?;
         run.schedule.stage("upsample", |pass| {
             self.depth.upsample(gpu, pass, &p, &cells.depth, &cells.confidence, &depth, &confidence);
             Ok(())
         })?;
-        if let Some(c) = consistency {
+        if let Some(c) = &settings.consistency {
             let filtered = gpu.zeros("depth (consistent)", 4 * pixels)?;
             let params = ConsistencyParams {
                 min_views: c.min_views,
