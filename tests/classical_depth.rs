@@ -66,3 +66,47 @@ fn fronto_parallel_plane_comes_out_at_its_depth() {
     let i = 60 * 160 + 80;
     assert!(maps.depth[i] > 0.0 && (maps.points[3 * i + 2] - maps.depth[i]).abs() < 1e-4 * maps.depth[i]);
 }
+
+/// Inputs larger than one storage binding are split, never truncated: with bindings
+/// capped at the size of the point maps (one tensor, like the global grid, that must
+/// fit), the features go into two pages and the fine sweep's volumes into one chunk per
+/// view, and the depth maps are bit-identical to the unsplit run.
+#[test]
+fn splitting_tensors_over_bindings_changes_nothing() {
+    let cams = fronto_parallel_rig(4, 96, 72);
+    let images = render_plane(&cams, PLANE_DEPTH);
+    let views = Views { images: &images, cameras: &cams };
+    let range = DepthRange::from_baselines(&cams).unwrap();
+    let mut settings = ClassicalSettings { hypotheses: 32, ..ClassicalSettings::default() };
+    settings.sweeps[1].hypotheses = 48;
+    let run = |gpu: &Gpu| {
+        let classical = Classical::new(gpu).unwrap();
+        classical.reconstruct(gpu, &views, range, &settings).unwrap().read(gpu).unwrap().depth
+    };
+    let whole = run(&Gpu::new().unwrap());
+    let mut small = Gpu::new().unwrap();
+    // Point maps: 4 views x 96 x 72 x 3 floats. Features are 108 KiB per view (three
+    // views a page), fine-sweep volumes 48 x 48 x 36 floats, exactly one view a chunk.
+    small.limit_storage_binding(4 * 4 * 96 * 72 * 3);
+    let split = run(&small);
+    assert!(whole.iter().filter(|d| **d > 0.0).count() > whole.len() / 2);
+    assert_eq!(whole, split);
+}
+
+/// A view count beyond what four feature pages can bind is refused with an error that
+/// names the tensor, not truncated.
+#[test]
+fn tensors_beyond_the_binding_limit_are_refused_by_name() {
+    let cams = fronto_parallel_rig(6, 64, 48);
+    let images = render_plane(&cams, PLANE_DEPTH);
+    let mut gpu = Gpu::new().unwrap();
+    gpu.limit_storage_binding(4 * 64 * 16 * 12);
+    let classical = Classical::new(&gpu).unwrap();
+    let views = Views { images: &images, cameras: &cams };
+    let range = DepthRange::from_baselines(&cams).unwrap();
+    match classical.reconstruct(&gpu, &views, range, &ClassicalSettings::default()) {
+        Err(s2smvs::EngineError::Gpu(s2smvs::GpuError::TensorTooLarge { name, .. })) => assert_eq!(name, "features"),
+        Err(e) => panic!("unexpected error {e}"),
+        Ok(_) => panic!("six views cannot fit four pages of one view each"),
+    }
+}

@@ -111,4 +111,42 @@ mod tests {
             1e-5,
         );
     }
+
+    /// 2560 x 1664 pixels are 66,560 workgroups of 64: past the 65,535 per dimension
+    /// that a dispatch may have, so the grid is folded into two dimensions.
+    #[test]
+    fn grids_beyond_the_dispatch_limit_are_folded() {
+        let gpu = test_scenes::gpu();
+        let kernel = RayMap::new(gpu).unwrap();
+        let (w, h) = (2560u32, 1664u32);
+        assert!((w * h) as u64 / 64 > gpu.report.max_workgroups_per_dimension as u64);
+        let cams = test_scenes::diverse_cameras(1, w, h);
+        let p = RayMapParams { width: w, height: h, views: 1, inverse_scale: 1.0 };
+        let cameras = upload_cameras(gpu, &cams).unwrap();
+        let rays = gpu.zeros("rays", 4 * 6 * p.pixels()).unwrap();
+        run(gpu, |pass| kernel.rays(gpu, pass, &p, &cameras, &rays));
+        assert_close("folded ray map", &gpu.read::<f32>(&rays).unwrap(), &reference::ray_map(&cams, 1.0), 1e-5, 1e-5);
+    }
+
+    /// A kernel bound wrongly is a typed validation error naming the stage, not a panic.
+    #[test]
+    fn binding_mistakes_surface_as_validation_errors() {
+        let gpu = test_scenes::gpu();
+        let kernel = RayMap::new(gpu).unwrap();
+        let cams = test_scenes::diverse_cameras(1, 8, 8);
+        let p = RayMapParams { width: 8, height: 8, views: 1, inverse_scale: 1.0 };
+        let cameras = upload_cameras(gpu, &cams).unwrap();
+        let mut schedule = s2smvs_runtime::Schedule::new(gpu, true);
+        // The uniform bound where a storage buffer belongs.
+        let result = schedule.stage("misbound", |pass| {
+            let params = gpu.uniform("ray_map", &p);
+            let bindings = [(0, params.as_entire_binding()), (1, cameras.binding()), (2, params.as_entire_binding())];
+            kernel.shader.dispatch(gpu, pass, "ray_map", &bindings, 64);
+            Ok(())
+        });
+        match result {
+            Err(s2smvs_runtime::GpuError::Validation { stage, .. }) => assert_eq!(stage, "misbound"),
+            other => panic!("expected a validation error, got {:?}", other.map(|_| ())),
+        }
+    }
 }

@@ -138,6 +138,13 @@ impl Gpu {
         self.report.profile
     }
 
+    /// Binds at most `bytes` per storage binding from now on (never more than the
+    /// adapter allows): exercises the splitting of large tensors on small inputs, and
+    /// leaves headroom on devices shared with an application.
+    pub fn limit_storage_binding(&mut self, bytes: u64) {
+        self.report.max_storage_binding = self.report.max_storage_binding.min(bytes.max(4));
+    }
+
     /// Runs `f` (resource creation, encoding, submission) inside validation and
     /// out-of-memory error scopes and turns what they catch into typed errors.
     pub fn checked<R>(&self, stage: &str, f: impl FnOnce() -> R) -> Result<R, GpuError> {
