@@ -1,0 +1,90 @@
+// layout.wgsl — the network's data movements and input normalisations (MODEL.md §0, §3, §5).
+//
+// strided_copy:       out[o(b, i, j)] = in[s(b, i, j)] (+ addend[a(b, i, j)]) over the
+//                     extent B x I x J, where each of o, s, a is base + b·sb + i·si + j·sj.
+//                     Covers tokens [B, N, C] <-> channel-first [B, C, h, w] (a transpose:
+//                     one side's j stride is the other's row length), writing a token tensor
+//                     into a channel range of a wider one (concatenation, one call per part),
+//                     dropping or prepending the cls token (row offsets), and adding a
+//                     broadcast position embedding while doing so (addend b stride 0).
+// normalise_images:   ImageNet normalisation (x − mean[c]) / std[c] of RGB in [0, 1],
+//                     images [B, 3, H, W]; extent = (B, 3, H·W).
+// normalise_features: channel-first features [V, C, h, w] of views first .. first + count
+//                     → pixel-major [count, h, w, C], each pixel's vector divided by its L2
+//                     norm over channels (a zero vector stays zero); extent = (count, C, h·w,
+//                     first). This is the layout the cost-volume kernels read.
+// Bindings: 0 params, 1 input, 2 addend (strided_copy with has_addend), 3 output (rw).
+// Dispatch: one thread per output element (normalise_features: per pixel),
+//           ceil(count / 64) workgroups, folded.
+
+struct Params {
+    extent: vec4<u32>,     // B, I, J, and has_addend (strided_copy) or first view (features)
+    out_stride: vec4<u32>, // b, i, j strides and base, in elements
+    in_stride: vec4<u32>,
+    add_stride: vec4<u32>,
+}
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> input: array<f32>;
+@group(0) @binding(2) var<storage, read> addend: array<f32>;
+@group(0) @binding(3) var<storage, read_write> output: array<f32>;
+
+fn strided(stride: vec4<u32>, index: vec3<u32>) -> u32 {
+    return stride.w + dot(stride.xyz, index);
+}
+
+@compute @workgroup_size(WORKGROUP)
+fn strided_copy(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
+                @builtin(num_workgroups) groups: vec3<u32>) {
+    let t = thread_index(wid, lid, groups);
+    let e = params.extent;
+    if (t >= e.x * e.y * e.z) {
+        return;
+    }
+    let index = vec3<u32>(t / (e.y * e.z), (t / e.z) % e.y, t % e.z);
+    var value = input[strided(params.in_stride, index)];
+    if (e.w != 0u) {
+        value += addend[strided(params.add_stride, index)];
+    }
+    output[strided(params.out_stride, index)] = value;
+}
+
+const IMAGE_MEAN = vec3<f32>(0.485, 0.456, 0.406);
+const IMAGE_STD = vec3<f32>(0.229, 0.224, 0.225);
+
+@compute @workgroup_size(WORKGROUP)
+fn normalise_images(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
+                    @builtin(num_workgroups) groups: vec3<u32>) {
+    let t = thread_index(wid, lid, groups);
+    let e = params.extent;
+    if (t >= e.x * 3u * e.z) {
+        return;
+    }
+    let c = (t / e.z) % 3u;
+    output[t] = (input[t] - IMAGE_MEAN[c]) / IMAGE_STD[c];
+}
+
+@compute @workgroup_size(WORKGROUP)
+fn normalise_features(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
+                      @builtin(num_workgroups) groups: vec3<u32>) {
+    let t = thread_index(wid, lid, groups);
+    let e = params.extent;
+    let channels = e.y;
+    let pixels = e.z;
+    if (t >= e.x * pixels) {
+        return;
+    }
+    let view = t / pixels;
+    let pixel = t % pixels;
+    let source = (e.w + view) * channels * pixels + pixel;
+    var squares = 0.0;
+    for (var c = 0u; c < channels; c++) {
+        let v = input[source + c * pixels];
+        squares += v * v;
+    }
+    let norm = sqrt(squares);
+    let scale = select(0.0, 1.0 / norm, norm > 0.0);
+    for (var c = 0u; c < channels; c++) {
+        output[t * channels + c] = input[source + c * pixels] * scale;
+    }
+}

@@ -1,6 +1,7 @@
 //! `cargo xtask <task>`: benchmarks (figures printed, never asserted) and tools.
 
 mod bench_classical;
+mod bench_spatial;
 
 use std::process::ExitCode;
 
@@ -9,6 +10,8 @@ const USAGE: &str = "usage: cargo xtask <task>
 tasks:
   bench [--views N] [--size HxW] [--hypotheses T]
         global cost volume vs sequence-to-one volumes (default 8 views, 476x644, T = 128)
+  bench-spatial [--views N] [--both-variants]
+        the network's convolution and pooling kernels at base-config shapes (GFLOP/s)
   init-weights --config tiny|base --seed N --out FILE
         deterministic random S2S-MVS weights (safetensors, MODEL.md §6)";
 
@@ -16,6 +19,7 @@ fn main() -> ExitCode {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let result = match args.first().map(String::as_str) {
         Some("bench") => bench_classical::run(&args[1..]),
+        Some("bench-spatial") => bench_spatial::run(&args[1..]),
         Some("init-weights") => init_weights(&args[1..]),
         Some("-h" | "--help") => {
             println!("{USAGE}");
@@ -56,7 +60,8 @@ fn init_weights(args: &[String]) -> Result<(), String> {
     let seed = flag(args, "--seed")?.unwrap_or("0").parse::<u64>().map_err(|e| format!("--seed: {e}"))?;
     let out = flag(args, "--out")?.ok_or("--out FILE is required")?;
     let tensors = s2smvs_network::init_weights(&config, seed);
-    s2smvs_network::save_safetensors(std::path::Path::new(out), &config, &tensors).map_err(|e| e.to_string())?;
+    s2smvs_network::save_safetensors(std::path::Path::new(out), &config, &tensors)
+        .map_err(|e| e.to_string())?;
     println!("wrote {} tensors to {out}", tensors.len());
     Ok(())
 }

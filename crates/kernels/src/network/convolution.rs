@@ -1,1 +1,667 @@
+//! Convolutions of the network (`shaders/convolution.wgsl`): k x k conv2d with stride,
+//! zero padding and fused bias / input ReLU / residual / output ReLU / token-major
+//! output, and the kernel = stride transposed convolutions of the DPT head.
+//!
+//! Weights are packed once at load ([`Convolution::pack_conv2d`],
+//! [`Convolution::pack_conv_transpose2d`] from PyTorch layouts) into the GEMM layout
+//! both variants read. The variant follows the adapter ([`ConvVariant::for_profile`]).
 
+use crate::Shader;
+use bytemuck::{Pod, Zeroable};
+use s2smvs_runtime::{Gpu, GpuError, KernelProfile, Tensor};
+
+const FILE: &str = "convolution.wgsl";
+const WORKGROUP: u64 = crate::shader::WORKGROUP;
+// Mirrors of the WGSL constants that shape the dispatch.
+const BLOCK_VECS: u64 = 4;
+const BLOCK_PIXELS: u64 = 8;
+const TILE: u64 = 64;
+
+const HAS_BIAS: u32 = 1;
+const RELU_INPUT: u32 = 2;
+const RELU_OUTPUT: u32 = 4;
+const HAS_RESIDUAL: u32 = 8;
+const TOKEN_MAJOR: u32 = 16;
+
+/// The WGSL `Params` of the convolution entry points.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+struct ConvParams {
+    batch: u32,
+    in_channels: u32,
+    in_height: u32,
+    in_width: u32,
+    out_channels: u32,
+    grid_height: u32,
+    grid_width: u32,
+    kernel: u32,
+    stride: u32,
+    padding: u32,
+    step: u32,
+    slices: u32,
+    out_height: u32,
+    out_width: u32,
+    flags: u32,
+    channel_vecs: u32,
+}
+
+/// The WGSL `PackParams`: where packed element (slice, tap, ci, co) is in the source.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+struct PackParams {
+    out_channels: u32,
+    in_channels: u32,
+    taps: u32,
+    slices: u32,
+    out_stride: u32,
+    in_stride: u32,
+    tap_stride: u32,
+    slice_stride: u32,
+    channel_vecs: u32,
+    _pad: [u32; 3],
+}
+
+/// Which formulation of the GEMM runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ConvVariant {
+    /// Per-invocation register blocks with vec4 weight loads, no workgroup memory: CPU
+    /// rasterisers such as lavapipe.
+    RegisterBlocked,
+    /// 64 x 64 output tiles staged through workgroup memory: real GPUs.
+    WorkgroupTiled,
+}
+
+impl ConvVariant {
+    pub fn for_profile(profile: KernelProfile) -> Self {
+        match profile {
+            KernelProfile::Cpu => ConvVariant::RegisterBlocked,
+            KernelProfile::Gpu => ConvVariant::WorkgroupTiled,
+        }
+    }
+
+    fn entry(self) -> &'static str {
+        match self {
+            ConvVariant::RegisterBlocked => "conv2d_blocked",
+            ConvVariant::WorkgroupTiled => "conv2d_tiled",
+        }
+    }
+
+    /// Workgroups covering `p`, in the order the entry point decomposes its index.
+    fn workgroups(self, p: &ConvParams) -> u64 {
+        let pixels = p.batch as u64 * p.grid_height as u64 * p.grid_width as u64;
+        let (pixel_tiles, channel_tiles) = match self {
+            ConvVariant::RegisterBlocked => {
+                (pixels.div_ceil(WORKGROUP * BLOCK_PIXELS), (p.channel_vecs as u64).div_ceil(BLOCK_VECS))
+            }
+            ConvVariant::WorkgroupTiled => (pixels.div_ceil(TILE), (p.out_channels as u64).div_ceil(TILE)),
+        };
+        p.slices as u64 * pixel_tiles * channel_tiles
+    }
+}
+
+/// A batch of images (or feature maps) of one size.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ImageShape {
+    pub batch: u32,
+    pub height: u32,
+    pub width: u32,
+}
+
+impl ImageShape {
+    pub fn pixels(&self) -> u64 {
+        self.batch as u64 * self.height as u64 * self.width as u64
+    }
+}
+
+/// PyTorch's output size of a convolution along one side: `(n + 2p − k)/s + 1`.
+pub fn conv_output_size(n: u32, kernel: u32, stride: u32, padding: u32) -> u32 {
+    assert!(n + 2 * padding >= kernel, "kernel {kernel} larger than the padded side {n} + 2·{padding}");
+    (n + 2 * padding - kernel) / stride + 1
+}
+
+/// How the output is laid out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum OutputLayout {
+    /// `[B, Cout, H, W]`.
+    #[default]
+    ChannelFirst,
+    /// `[B, H·W, Cout]`: tokens, as the transformer reads them (patch embeds).
+    TokenMajor,
+}
+
+/// What a convolution fuses around its sum: `relu_output(sum(relu_input(x)) + bias + residual)`.
+#[derive(Clone, Copy, Default)]
+pub struct Fusion<'a> {
+    /// `[Cout]`.
+    pub bias: Option<&'a Tensor>,
+    pub relu_input: bool,
+    pub relu_output: bool,
+    /// In the output's shape and layout; added before `relu_output`. Not the output itself.
+    pub residual: Option<&'a Tensor>,
+    pub layout: OutputLayout,
+}
+
+/// One convolution's weights in the kernels' packed layout (see convolution.wgsl):
+/// `slices` matrices of `kernel²·Cin` rows of `ceil(Cout/4)` vec4.
+pub struct PackedWeights {
+    pub tensor: Tensor,
+    pub out_channels: u32,
+    pub in_channels: u32,
+    /// k of a k x k kernel (1 for a transposed convolution, whose k x k taps are slices).
+    pub kernel: u32,
+    /// 1 for a convolution; `stride²` for a transposed convolution.
+    pub slices: u32,
+}
+
+impl PackedWeights {
+    fn channel_vecs(&self) -> u32 {
+        self.out_channels.div_ceil(4)
+    }
+}
+
+/// The convolution kernels, compiled once per device.
+pub struct Convolution {
+    shader: Shader,
+    variant: ConvVariant,
+    /// Bound where an optional input (bias, residual) is absent; never read.
+    unbound: Tensor,
+}
+
+impl Convolution {
+    /// The variant suited to the adapter.
+    pub fn new(gpu: &Gpu) -> Result<Self, GpuError> {
+        Self::with_variant(gpu, ConvVariant::for_profile(gpu.profile()))
+    }
+
+    /// A given variant whatever the adapter (tests run both on lavapipe).
+    pub fn with_variant(gpu: &Gpu, variant: ConvVariant) -> Result<Self, GpuError> {
+        Ok(Convolution {
+            shader: Shader::new(gpu, FILE, &["pack_weights", variant.entry()])?,
+            variant,
+            unbound: gpu.zeros("convolution: unbound", 4)?,
+        })
+    }
+
+    pub fn variant(&self) -> ConvVariant {
+        self.variant
+    }
+
+    fn pack(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        source: &Tensor,
+        p: PackParams,
+        kernel: u32,
+    ) -> Result<PackedWeights, GpuError> {
+        let count = p.out_channels as u64 * p.in_channels as u64 * p.taps as u64 * p.slices as u64;
+        assert!(
+            source.bytes >= count * 4,
+            "{}: {} bytes hold fewer than {count} weights",
+            source.name,
+            source.bytes
+        );
+        let rows = p.slices as u64 * p.taps as u64 * p.in_channels as u64;
+        let vecs = rows * p.channel_vecs as u64;
+        let tensor = gpu.zeros(&format!("{} (packed)", source.name), (vecs + BLOCK_VECS) * 16)?;
+        let params = gpu.uniform("pack_weights", &p);
+        let bindings = [(6, params.as_entire_binding()), (7, source.binding()), (8, tensor.binding())];
+        self.shader.dispatch(gpu, pass, "pack_weights", &bindings, vecs);
+        Ok(PackedWeights {
+            tensor,
+            out_channels: p.out_channels,
+            in_channels: p.in_channels,
+            kernel,
+            slices: p.slices,
+        })
+    }
+
+    /// Packs Conv2d weights `[Cout, Cin, k, k]` (PyTorch layout).
+    pub fn pack_conv2d(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        weight: &Tensor,
+        out_channels: u32,
+        in_channels: u32,
+        kernel: u32,
+    ) -> Result<PackedWeights, GpuError> {
+        let taps = kernel * kernel;
+        let p = PackParams {
+            out_channels,
+            in_channels,
+            taps,
+            slices: 1,
+            out_stride: in_channels * taps,
+            in_stride: taps,
+            tap_stride: 1,
+            slice_stride: 0,
+            channel_vecs: out_channels.div_ceil(4),
+            _pad: [0; 3],
+        };
+        self.pack(gpu, pass, weight, p, kernel)
+    }
+
+    /// Packs ConvTranspose2d weights `[Cin, Cout, k, k]` (PyTorch layout) of a transposed
+    /// convolution whose stride is its kernel size `k`.
+    pub fn pack_conv_transpose2d(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        weight: &Tensor,
+        in_channels: u32,
+        out_channels: u32,
+        kernel: u32,
+    ) -> Result<PackedWeights, GpuError> {
+        let taps = kernel * kernel;
+        let p = PackParams {
+            out_channels,
+            in_channels,
+            taps: 1,
+            slices: taps,
+            out_stride: taps,
+            in_stride: out_channels * taps,
+            tap_stride: 0,
+            slice_stride: 1,
+            channel_vecs: out_channels.div_ceil(4),
+            _pad: [0; 3],
+        };
+        self.pack(gpu, pass, weight, p, 1)
+    }
+
+    /// `output = conv2d(input)` with `fusion`: `input [B, Cin, H, W]`, output
+    /// `[B, Cout, Ho, Wo]` or `[B, Ho·Wo, Cout]` with `Ho = (H + 2p − k)/s + 1`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn conv2d(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        weights: &PackedWeights,
+        input: &Tensor,
+        shape: ImageShape,
+        stride: u32,
+        padding: u32,
+        fusion: &Fusion<'_>,
+        output: &Tensor,
+    ) {
+        assert_eq!(weights.slices, 1, "transposed-convolution weights go to conv_transpose2d");
+        let out_h = conv_output_size(shape.height, weights.kernel, stride, padding);
+        let out_w = conv_output_size(shape.width, weights.kernel, stride, padding);
+        let p = ConvParams {
+            batch: shape.batch,
+            in_channels: weights.in_channels,
+            in_height: shape.height,
+            in_width: shape.width,
+            out_channels: weights.out_channels,
+            grid_height: out_h,
+            grid_width: out_w,
+            kernel: weights.kernel,
+            stride,
+            padding,
+            step: 1,
+            slices: 1,
+            out_height: out_h,
+            out_width: out_w,
+            flags: 0,
+            channel_vecs: weights.channel_vecs(),
+        };
+        self.encode(gpu, pass, p, weights, input, fusion, output);
+    }
+
+    /// `output = conv_transpose2d(input) + bias` with stride = the packed kernel size:
+    /// `input [B, Cin, h, w]` → `[B, Cout, h·k, w·k]`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn conv_transpose2d(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        weights: &PackedWeights,
+        input: &Tensor,
+        shape: ImageShape,
+        bias: Option<&Tensor>,
+        output: &Tensor,
+    ) {
+        let step = (weights.slices as f64).sqrt().round() as u32;
+        assert_eq!(
+            step * step,
+            weights.slices,
+            "transposed-convolution weights come from pack_conv_transpose2d"
+        );
+        let p = ConvParams {
+            batch: shape.batch,
+            in_channels: weights.in_channels,
+            in_height: shape.height,
+            in_width: shape.width,
+            out_channels: weights.out_channels,
+            grid_height: shape.height,
+            grid_width: shape.width,
+            kernel: 1,
+            stride: 1,
+            padding: 0,
+            step,
+            slices: weights.slices,
+            out_height: shape.height * step,
+            out_width: shape.width * step,
+            flags: 0,
+            channel_vecs: weights.channel_vecs(),
+        };
+        self.encode(gpu, pass, p, weights, input, &Fusion { bias, ..Fusion::default() }, output);
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn encode(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        mut p: ConvParams,
+        weights: &PackedWeights,
+        input: &Tensor,
+        fusion: &Fusion<'_>,
+        output: &Tensor,
+    ) {
+        let in_count = p.batch as u64 * p.in_channels as u64 * p.in_height as u64 * p.in_width as u64;
+        let out_count = p.batch as u64 * p.out_channels as u64 * p.out_height as u64 * p.out_width as u64;
+        assert!(
+            input.bytes >= in_count * 4,
+            "{}: {} bytes, {in_count} values needed",
+            input.name,
+            input.bytes
+        );
+        assert!(
+            output.bytes >= out_count * 4,
+            "{}: {} bytes, {out_count} values needed",
+            output.name,
+            output.bytes
+        );
+        let flag = |on: bool, bit: u32| if on { bit } else { 0 };
+        p.flags = flag(fusion.bias.is_some(), HAS_BIAS)
+            | flag(fusion.relu_input, RELU_INPUT)
+            | flag(fusion.relu_output, RELU_OUTPUT)
+            | flag(fusion.residual.is_some(), HAS_RESIDUAL)
+            | flag(fusion.layout == OutputLayout::TokenMajor, TOKEN_MAJOR);
+        let params = gpu.uniform("conv2d", &p);
+        let bindings = [
+            (0, params.as_entire_binding()),
+            (1, input.binding()),
+            (2, weights.tensor.binding()),
+            (3, fusion.bias.unwrap_or(&self.unbound).binding()),
+            (4, fusion.residual.unwrap_or(&self.unbound).binding()),
+            (5, output.binding()),
+        ];
+        let entry = self.variant.entry();
+        self.shader.dispatch(gpu, pass, entry, &bindings, self.variant.workgroups(&p) * WORKGROUP);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::network::layout::tests::random_tensor;
+    use crate::test_scenes::{self, assert_close, run};
+    use s2smvs_network::Tensor as HostTensor;
+    use s2smvs_reference::network::{add, conv2d, conv_transpose2d, image_to_tokens, relu};
+
+    const VARIANTS: [ConvVariant; 2] = [ConvVariant::RegisterBlocked, ConvVariant::WorkgroupTiled];
+
+    struct Case {
+        batch: usize,
+        cin: usize,
+        cout: usize,
+        height: usize,
+        width: usize,
+        kernel: usize,
+        stride: usize,
+        padding: usize,
+        bias: bool,
+        relu_input: bool,
+        relu_output: bool,
+        residual: bool,
+        layout: OutputLayout,
+    }
+
+    const PLAIN: Case = Case {
+        batch: 1,
+        cin: 1,
+        cout: 1,
+        height: 1,
+        width: 1,
+        kernel: 1,
+        stride: 1,
+        padding: 0,
+        bias: false,
+        relu_input: false,
+        relu_output: false,
+        residual: false,
+        layout: OutputLayout::ChannelFirst,
+    };
+
+    /// The shapes the network uses, shrunk to sizes that cross every block boundary:
+    /// pixel counts past one 512-pixel register tile and several 64-pixel GEMM tiles,
+    /// channel counts that are not multiples of 4, 16 or 64, reductions that are not
+    /// multiples of the 16-row K step, odd sides, and B = 3.
+    fn cases() -> Vec<Case> {
+        vec![
+            // DPT residual unit's second conv: 3x3 over ReLU(x), plus the residual.
+            Case {
+                batch: 3,
+                cin: 5,
+                cout: 13,
+                height: 11,
+                width: 9,
+                kernel: 3,
+                padding: 1,
+                bias: true,
+                relu_input: true,
+                residual: true,
+                ..PLAIN
+            },
+            // ResNet stem: 7x7 / 2, pad 3, ReLU out.
+            Case {
+                batch: 2,
+                cin: 3,
+                cout: 70,
+                height: 23,
+                width: 17,
+                kernel: 7,
+                stride: 2,
+                padding: 3,
+                relu_output: true,
+                ..PLAIN
+            },
+            // BasicBlock conv2: relu(conv + identity).
+            Case {
+                batch: 3,
+                cin: 6,
+                cout: 6,
+                height: 13,
+                width: 15,
+                kernel: 3,
+                padding: 1,
+                residual: true,
+                relu_output: true,
+                ..PLAIN
+            },
+            // 1x1 projections.
+            Case { batch: 3, cin: 19, cout: 7, height: 7, width: 13, bias: true, ..PLAIN },
+            // DPT resize_layers[3]: 3x3 / 2, pad 1, even and odd sides.
+            Case {
+                batch: 1,
+                cin: 9,
+                cout: 66,
+                height: 10,
+                width: 7,
+                kernel: 3,
+                stride: 2,
+                padding: 1,
+                bias: true,
+                ..PLAIN
+            },
+            // Patch embeds 14/14 and 2/2, written token-major.
+            Case {
+                batch: 2,
+                cin: 3,
+                cout: 21,
+                height: 28,
+                width: 42,
+                kernel: 14,
+                stride: 14,
+                bias: true,
+                layout: OutputLayout::TokenMajor,
+                ..PLAIN
+            },
+            Case {
+                batch: 3,
+                cin: 5,
+                cout: 67,
+                height: 10,
+                width: 14,
+                kernel: 2,
+                stride: 2,
+                bias: true,
+                residual: true,
+                layout: OutputLayout::TokenMajor,
+                ..PLAIN
+            },
+        ]
+    }
+
+    fn expected(
+        case: &Case,
+        x: &HostTensor,
+        w: &HostTensor,
+        b: Option<&HostTensor>,
+        r: Option<&HostTensor>,
+    ) -> HostTensor {
+        let x = if case.relu_input { relu(x) } else { x.clone() };
+        let mut y = conv2d(&x, w, b, case.stride, case.padding);
+        if case.layout == OutputLayout::TokenMajor {
+            y = image_to_tokens(&y);
+        }
+        if let Some(r) = r {
+            y = add(&y, r);
+        }
+        if case.relu_output {
+            y = relu(&y);
+        }
+        y
+    }
+
+    #[test]
+    fn conv2d_matches_the_reference_in_both_variants() {
+        let gpu = test_scenes::gpu();
+        for variant in VARIANTS {
+            let kernel = Convolution::with_variant(gpu, variant).unwrap();
+            for (i, case) in cases().iter().enumerate() {
+                let seed = 100 * i as u64;
+                let x = random_tensor(&[case.batch, case.cin, case.height, case.width], seed, 1.0);
+                let taps = case.cin * case.kernel * case.kernel;
+                // Weights scaled by 1/√taps keep the outputs O(1) at every reduction length.
+                let w = random_tensor(
+                    &[case.cout, case.cin, case.kernel, case.kernel],
+                    seed + 1,
+                    1.0 / (taps as f32).sqrt(),
+                );
+                let b = case.bias.then(|| random_tensor(&[case.cout], seed + 2, 1.0));
+                let out_h = (case.height + 2 * case.padding - case.kernel) / case.stride + 1;
+                let out_w = (case.width + 2 * case.padding - case.kernel) / case.stride + 1;
+                let r = case.residual.then(|| {
+                    let shape = match case.layout {
+                        OutputLayout::ChannelFirst => vec![case.batch, case.cout, out_h, out_w],
+                        OutputLayout::TokenMajor => vec![case.batch, out_h * out_w, case.cout],
+                    };
+                    random_tensor(&shape, seed + 3, 1.0)
+                });
+                let want = expected(case, &x, &w, b.as_ref(), r.as_ref());
+
+                let input = gpu.upload("x", &x.data).unwrap();
+                let weight = gpu.upload("w", &w.data).unwrap();
+                let bias = b.as_ref().map(|b| gpu.upload("bias", &b.data).unwrap());
+                let residual = r.as_ref().map(|r| gpu.upload("residual", &r.data).unwrap());
+                let output = gpu.zeros("y", want.numel() as u64 * 4).unwrap();
+                let shape = ImageShape {
+                    batch: case.batch as u32,
+                    height: case.height as u32,
+                    width: case.width as u32,
+                };
+                let fusion = Fusion {
+                    bias: bias.as_ref(),
+                    relu_input: case.relu_input,
+                    relu_output: case.relu_output,
+                    residual: residual.as_ref(),
+                    layout: case.layout,
+                };
+                run(gpu, |pass| {
+                    let packed = kernel
+                        .pack_conv2d(
+                            gpu,
+                            pass,
+                            &weight,
+                            case.cout as u32,
+                            case.cin as u32,
+                            case.kernel as u32,
+                        )
+                        .unwrap();
+                    kernel.conv2d(
+                        gpu,
+                        pass,
+                        &packed,
+                        &input,
+                        shape,
+                        case.stride as u32,
+                        case.padding as u32,
+                        &fusion,
+                        &output,
+                    );
+                });
+                // f32 sums of up to 588 products (weights O(1/√taps), inputs O(1), so partial
+                // sums O(1)) against f64 sums: rounding grows like √taps·ulp ≈ 1.5e-6 (5e-7
+                // observed). 5e-6 leaves a margin and still catches a misplaced tap (≳ 1e-2).
+                assert_close(
+                    &format!("{variant:?} case {i}"),
+                    &gpu.read::<f32>(&output).unwrap(),
+                    &want.data,
+                    5e-6,
+                    5e-6,
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn conv_transpose2d_matches_the_reference_in_both_variants() {
+        let gpu = test_scenes::gpu();
+        for variant in VARIANTS {
+            let kernel = Convolution::with_variant(gpu, variant).unwrap();
+            // DPT's 4/4 and 2/2 up-samplers with B = 3, odd sides, Cout past one 64 tile.
+            for (k, batch, cin, cout, h, w) in
+                [(4usize, 3usize, 7usize, 9usize, 5usize, 3usize), (2, 3, 13, 70, 7, 9)]
+            {
+                let seed = 7 * k as u64;
+                let x = random_tensor(&[batch, cin, h, w], seed, 1.0);
+                let wt = random_tensor(&[cin, cout, k, k], seed + 1, 1.0 / (cin as f32).sqrt());
+                let b = random_tensor(&[cout], seed + 2, 1.0);
+                let want = conv_transpose2d(&x, &wt, Some(&b), k);
+
+                let input = gpu.upload("x", &x.data).unwrap();
+                let weight = gpu.upload("w", &wt.data).unwrap();
+                let bias = gpu.upload("bias", &b.data).unwrap();
+                let output = gpu.zeros("y", want.numel() as u64 * 4).unwrap();
+                let shape = ImageShape { batch: batch as u32, height: h as u32, width: w as u32 };
+                run(gpu, |pass| {
+                    let packed = kernel
+                        .pack_conv_transpose2d(gpu, pass, &weight, cin as u32, cout as u32, k as u32)
+                        .unwrap();
+                    kernel.conv_transpose2d(gpu, pass, &packed, &input, shape, Some(&bias), &output);
+                });
+                // Sums of ≤ 13 products and the bias: a few ulp of O(1) values (2.4e-7 observed).
+                assert_close(
+                    &format!("{variant:?} k = {k}"),
+                    &gpu.read::<f32>(&output).unwrap(),
+                    &want.data,
+                    2e-6,
+                    2e-6,
+                );
+            }
+        }
+    }
+}
