@@ -105,7 +105,9 @@ fn tensors_beyond_the_binding_limit_are_refused_by_name() {
     let views = Views { images: &images, cameras: &cams };
     let range = DepthRange::from_baselines(&cams).unwrap();
     match classical.reconstruct(&gpu, &views, range, &ClassicalSettings::default()) {
-        Err(s2smvs::EngineError::Gpu(s2smvs::GpuError::TensorTooLarge { name, .. })) => assert_eq!(name, "features"),
+        Err(s2smvs::EngineError::Gpu(s2smvs::GpuError::TensorTooLarge { name, .. })) => {
+            assert_eq!(name, "features")
+        }
         Err(e) => panic!("unexpected error {e}"),
         Ok(_) => panic!("six views cannot fit four pages of one view each"),
     }

@@ -1,6 +1,6 @@
 //! The global cost volume against the conventional per-view volumes it replaces.
 
-use s2smvs::classical::{Classical, ClassicalSettings, VolumeSource, Views};
+use s2smvs::classical::{Classical, ClassicalSettings, Views, VolumeSource};
 use s2smvs::Gpu;
 use s2smvs_geometry::DepthRange;
 use s2smvs_scene::{render, SceneSpec};
@@ -27,7 +27,8 @@ fn global_and_sequence_to_one_depths_agree_within_a_bin() {
     let (global, global_report) = depth(VolumeSource::Global);
     let (per_view, per_view_report) = depth(VolumeSource::SequenceToOne);
     let bin = range.log_span() / 63.0;
-    let both: Vec<(f32, f32)> = global.iter().zip(&per_view).filter(|(a, b)| **a > 0.0 && **b > 0.0).map(|(a, b)| (*a, *b)).collect();
+    let both: Vec<(f32, f32)> =
+        global.iter().zip(&per_view).filter(|(a, b)| **a > 0.0 && **b > 0.0).map(|(a, b)| (*a, *b)).collect();
     let share_within = |bins: f64| {
         let agree = both.iter().filter(|(a, b)| ((*a as f64) / (*b as f64)).ln().abs() <= bins * bin).count();
         agree as f64 / both.len() as f64
@@ -46,5 +47,8 @@ fn global_and_sequence_to_one_depths_agree_within_a_bin() {
     assert!(valid >= 0.8, "only {:.1}% of cells valid in both", 100.0 * valid);
     // Measured: 55% within one bin, see the print for two. Both volumes carry stage
     // 1's interpolation bias (tests/classical_depth.rs), in different places.
-    assert!(share >= 0.5 && share_two >= 0.6, "only {share:.3} agree within one bin, {share_two:.3} within two");
+    assert!(
+        share >= 0.5 && share_two >= 0.6,
+        "only {share:.3} agree within one bin, {share_two:.3} within two"
+    );
 }

@@ -116,7 +116,8 @@ pub fn upsample(
                 let (mut log_sum, mut weight, mut conf) = (0.0f64, 0.0f64, 0.0f64);
                 for (yy, xx, wgt) in taps {
                     let d = cells.depth[at(yy, xx)] as f64;
-                    let same_surface = edge_log_threshold.is_none_or(|t| (d.max(1e-30).ln() - log_nearest).abs() <= t);
+                    let same_surface =
+                        edge_log_threshold.is_none_or(|t| (d.max(1e-30).ln() - log_nearest).abs() <= t);
                     if d > 0.0 && same_surface {
                         log_sum += wgt * d.ln();
                         weight += wgt;

@@ -92,9 +92,21 @@ impl Default for ClassicalSettings {
             range_refinement: false,
             sweeps: vec![
                 // Wide enough for stage 1's bias and most of its outliers, 1.7% steps.
-                Sweep { prior_median_radius: 2, stride: 4, hypotheses: 32, half_width: 0.26, keep_prior: false },
+                Sweep {
+                    prior_median_radius: 2,
+                    stride: 4,
+                    hypotheses: 32,
+                    half_width: 0.26,
+                    keep_prior: false,
+                },
                 // Half resolution, 0.6% steps around that.
-                Sweep { prior_median_radius: 1, stride: 2, hypotheses: 9, half_width: 0.025, keep_prior: true },
+                Sweep {
+                    prior_median_radius: 1,
+                    stride: 2,
+                    hypotheses: 9,
+                    half_width: 0.025,
+                    keep_prior: true,
+                },
             ],
             consistency: None,
             timed: true,
@@ -543,7 +555,12 @@ impl Classical {
     }
 
     /// Upsampling to full size, stage 4, and point maps.
-    fn finish(&self, mut run: Pipeline<'_>, cells: &CellMaps, settings: &ClassicalSettings) -> Result<DepthMaps, EngineError> {
+    fn finish(
+        &self,
+        mut run: Pipeline<'_>,
+        cells: &CellMaps,
+        settings: &ClassicalSettings,
+    ) -> Result<DepthMaps, EngineError> {
         let gpu = run.schedule.gpu();
         let pixels = (run.views * run.width * run.height) as u64;
         let unused_range = DepthRange { min: 1.0, max: 2.0 };

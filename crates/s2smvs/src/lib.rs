@@ -8,6 +8,7 @@
 
 pub mod classical;
 mod error;
+pub mod tool;
 
 pub use error::EngineError;
 pub use s2smvs_geometry as geometry;

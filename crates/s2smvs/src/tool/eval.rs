@@ -1,0 +1,103 @@
+//! `s2smvs eval`: MODEL.md §7 metrics of a reconstruction against a synthetic scene's
+//! ground truth.
+//!
+//! The scene folder is what `s2smvs_scene::write_scene` writes: `sparse/` (the COLMAP
+//! model, whose cameras are the exact ones the images were rendered with), `images/`, and
+//! `gt/S.npy`, the true camera-frame depth at every pixel centre at the image's size (0
+//! where the ray hits nothing). The prediction is a reconstruction's `depth/S.npy`, at
+//! the same size. Both become point maps in the frame of the first view (the cameras
+//! rebased on it); the scores are `s2smvs_outputs::metrics`, per view and pooled over
+//! the scene's pixels.
+
+use super::outputs::depth_path;
+use super::ToolError;
+use s2smvs_geometry::rebase_to_first_view;
+use s2smvs_input::read_colmap;
+use s2smvs_outputs::{evaluate, format_table, npy, write_atomic, EvalView, Metrics};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct EvalArgs {
+    /// A reconstruction's output folder.
+    pub pred: PathBuf,
+    /// The scene folder.
+    pub gt: PathBuf,
+    /// Where to write the scores; None: `pred/eval.json`.
+    pub json: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ViewScore {
+    pub name: String,
+    pub stem: String,
+    #[serde(flatten)]
+    pub metrics: Metrics,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Evaluation {
+    pub pred: PathBuf,
+    pub gt: PathBuf,
+    pub views: Vec<ViewScore>,
+    pub overall: Metrics,
+    /// Where the JSON went.
+    #[serde(skip)]
+    pub json: PathBuf,
+}
+
+impl Evaluation {
+    /// The per-view table (rows are view indices, in the scene's image order) and the
+    /// pooled row.
+    pub fn table(&self) -> String {
+        let per_view: Vec<Metrics> = self.views.iter().map(|v| v.metrics).collect();
+        format_table(&per_view, &self.overall)
+    }
+}
+
+/// An `f32 [H, W]` map of the expected size.
+fn read_map(path: &Path, width: u32, height: u32) -> Result<Vec<f32>, ToolError> {
+    let (shape, data) = npy::read_f32(path)?;
+    if shape != [height as usize, width as usize] {
+        return Err(ToolError::Invalid(format!(
+            "{}: shape {shape:?}, but the view's camera is {width}x{height} (expected [{height}, {width}])",
+            path.display()
+        )));
+    }
+    Ok(data)
+}
+
+pub fn run(args: &EvalArgs) -> Result<Evaluation, ToolError> {
+    let scene = read_colmap(&args.gt.join("sparse"), &args.gt.join("images"))?;
+    let cameras = rebase_to_first_view(&scene.cameras());
+    let mut maps = Vec::with_capacity(scene.views.len());
+    for (view, camera) in scene.views.iter().zip(&cameras) {
+        let gt =
+            read_map(&args.gt.join("gt").join(format!("{}.npy", view.stem)), camera.width, camera.height)?;
+        let pred = read_map(&args.pred.join(depth_path(&view.stem)), camera.width, camera.height)?;
+        maps.push((pred, gt));
+    }
+    let views = maps
+        .iter()
+        .zip(&cameras)
+        .enumerate()
+        .map(|(i, ((pred, gt), camera))| EvalView::new(i, *camera, pred, gt))
+        .collect::<Result<Vec<_>, _>>()?;
+    let (per_view, overall) = evaluate(&views);
+    let evaluation = Evaluation {
+        pred: args.pred.clone(),
+        gt: args.gt.clone(),
+        views: scene
+            .views
+            .iter()
+            .zip(per_view)
+            .map(|(v, metrics)| ViewScore { name: v.name.clone(), stem: v.stem.clone(), metrics })
+            .collect(),
+        overall,
+        json: args.json.clone().unwrap_or_else(|| args.pred.join("eval.json")),
+    };
+    let json = serde_json::to_vec_pretty(&evaluation)
+        .map_err(|e| ToolError::Invalid(format!("{}: {e}", evaluation.json.display())))?;
+    write_atomic(&evaluation.json, &json)?;
+    Ok(evaluation)
+}

@@ -1,0 +1,131 @@
+//! `report.json`: what was run on what, how long it took and what came out, so that a
+//! result can be reproduced and a slow or sparse one explained.
+
+use super::depth_range::ChosenRange;
+use super::processing_size::ProcessingSize;
+use super::ToolError;
+use crate::Gpu;
+use s2smvs_outputs::{write_atomic, FusionCounts, FusionParams, OutputDir};
+use serde::Serialize;
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub tool: String,
+    pub adapter: Adapter,
+    pub mode: &'static str,
+    pub input: InputSummary,
+    pub processing_size: ProcessingSize,
+    pub views_per_chunk: usize,
+    /// The user's `--depth-range`, if any.
+    pub depth_range_override: Option<(f64, f64)>,
+    /// The engine's settings.
+    pub settings: serde_json::Value,
+    pub fusion: FusionParams,
+    /// Whether `colmap/` was written.
+    pub colmap_workspace: bool,
+    pub chunks: Vec<ChunkReport>,
+    pub views: Vec<ViewReport>,
+    pub fused_points: usize,
+    pub fusion_counts: FusionCounts,
+    pub timings: Timings,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Adapter {
+    pub name: String,
+    pub backend: String,
+    pub device_type: String,
+    pub driver: String,
+    pub kernels: String,
+}
+
+impl Adapter {
+    pub fn of(gpu: &Gpu) -> Adapter {
+        let r = &gpu.report;
+        Adapter {
+            name: r.name.clone(),
+            backend: r.backend.clone(),
+            device_type: r.device_type.clone(),
+            driver: r.driver.clone(),
+            kernels: format!("{:?}", r.profile),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct InputSummary {
+    /// "colmap" or "cameras".
+    pub kind: &'static str,
+    pub paths: Vec<String>,
+    pub views: usize,
+    pub sparse_points: usize,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ChunkReport {
+    /// Image names; the first is the anchor (the chunk's view 0).
+    pub views: Vec<String>,
+    /// The views whose outputs come from this chunk.
+    pub outputs: Vec<String>,
+    pub depth_range: ChosenRange,
+    /// Seconds in the engine (GPU, including reading its results back) and writing the
+    /// chunk's view outputs.
+    pub engine_seconds: f64,
+    pub write_seconds: f64,
+    /// Seconds per engine stage.
+    pub stages: Vec<(String, f64)>,
+    /// The engine's own report (grids, ranges per pass, peak GPU memory).
+    pub engine: serde_json::Value,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ViewReport {
+    pub name: String,
+    pub stem: String,
+    /// Index into `chunks` of the chunk its outputs come from.
+    pub chunk: usize,
+    pub width: u32,
+    pub height: u32,
+    /// Pixels with a valid depth at the image's own size, and their share.
+    pub valid_pixels: u64,
+    pub valid_share: f64,
+    /// Points of `points.ply` seeded from this view.
+    pub fused_points: usize,
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Timings {
+    /// Choosing the mode and compiling its kernels.
+    pub setup_seconds: f64,
+    pub read_input_seconds: f64,
+    /// Decoding the images and resizing them to the processing size.
+    pub load_images_seconds: f64,
+    pub engine_seconds: f64,
+    pub write_views_seconds: f64,
+    pub fusion_seconds: f64,
+    pub total_seconds: f64,
+    /// Engine stages summed over chunks, in order of first appearance.
+    pub stages: Vec<(String, f64)>,
+}
+
+impl Timings {
+    pub fn add_chunk(&mut self, chunk: &ChunkReport) {
+        self.engine_seconds += chunk.engine_seconds;
+        self.write_views_seconds += chunk.write_seconds;
+        for (name, seconds) in &chunk.stages {
+            match self.stages.iter_mut().find(|(n, _)| n == name) {
+                Some((_, total)) => *total += seconds,
+                None => self.stages.push((name.clone(), *seconds)),
+            }
+        }
+    }
+}
+
+impl Report {
+    pub fn write(&self, out: &OutputDir) -> Result<(), ToolError> {
+        let json =
+            serde_json::to_vec_pretty(self).map_err(|e| ToolError::Invalid(format!("report.json: {e}")))?;
+        write_atomic(&out.path("report.json")?, &json)?;
+        Ok(())
+    }
+}
