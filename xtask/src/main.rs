@@ -13,7 +13,9 @@ tasks:
   bench-spatial [--views N] [--both-variants]
         the network's convolution and pooling kernels at base-config shapes (GFLOP/s)
   init-weights --config tiny|base --seed N --out FILE
-        deterministic random S2S-MVS weights (safetensors, MODEL.md §6)";
+        deterministic random S2S-MVS weights (safetensors, MODEL.md §6)
+  check-ply FILE
+        reads a points.ply with a standard reader (python3 + trimesh: pip install trimesh)";
 
 fn main() -> ExitCode {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -21,6 +23,7 @@ fn main() -> ExitCode {
         Some("bench") => bench_classical::run(&args[1..]),
         Some("bench-spatial") => bench_spatial::run(&args[1..]),
         Some("init-weights") => init_weights(&args[1..]),
+        Some("check-ply") => check_ply(&args[1..]),
         Some("-h" | "--help") => {
             println!("{USAGE}");
             Ok(())
@@ -64,4 +67,16 @@ fn init_weights(args: &[String]) -> Result<(), String> {
         .map_err(|e| e.to_string())?;
     println!("wrote {} tensors to {out}", tensors.len());
     Ok(())
+}
+
+/// The output contract seen from outside: a standard PLY reader must load the cloud.
+fn check_ply(args: &[String]) -> Result<(), String> {
+    let file = args.first().ok_or("check-ply needs the PLY file")?;
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/python/check_ply.py");
+    let status = std::process::Command::new("python3")
+        .arg(script)
+        .arg(file)
+        .status()
+        .map_err(|e| format!("could not run python3: {e}"))?;
+    status.success().then_some(()).ok_or_else(|| format!("{file} failed the check (see above)"))
 }
