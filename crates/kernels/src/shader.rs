@@ -20,6 +20,12 @@ pub const SOURCES: &[(&str, &str)] = &[
     ("layout.wgsl", include_str!("../../../shaders/layout.wgsl")),
 ];
 
+/// Families that call functions of another family (matmul's fused GELU epilogue is the
+/// standalone GELU of elementwise.wgsl): the other family's source is compiled in front
+/// of theirs. Its resources and entry points come along unused; naga and the derived
+/// pipeline layouts only consider what an entry point uses.
+const DEPENDENCIES: &[(&str, &[&str])] = &[("matmul.wgsl", &["elementwise.wgsl"])];
+
 /// Threads per workgroup of every 1D kernel (`WORKGROUP` in common.wgsl).
 pub const WORKGROUP: u64 = 64;
 
@@ -37,14 +43,23 @@ pub struct Shader {
 }
 
 impl Shader {
-    /// The WGSL that is compiled for `file`: the common prelude, then the family.
+    /// The WGSL that is compiled for `file`: the common prelude, the families it depends
+    /// on, then the family.
     pub fn source(file: &str) -> String {
-        let body = SOURCES.iter().find(|(name, _)| *name == file).map(|(_, s)| *s).unwrap_or_default();
-        format!("{COMMON}\n{body}")
+        let body = |file: &str| SOURCES.iter().find(|(name, _)| *name == file).map(|(_, s)| *s).unwrap_or_default();
+        let dependencies = DEPENDENCIES.iter().find(|(name, _)| *name == file).map(|(_, d)| *d).unwrap_or_default();
+        let mut source = format!("{COMMON}\n");
+        for dependency in dependencies {
+            source.push_str(body(dependency));
+            source.push('\n');
+        }
+        source.push_str(body(file));
+        source
     }
 
     pub fn new(gpu: &Gpu, file: &str, entries: &[&'static str]) -> Result<Shader, GpuError> {
-        let variants: Vec<Variant> = entries.iter().map(|e| Variant { label: e, entry: e, constants: &[] }).collect();
+        let variants: Vec<Variant> =
+            entries.iter().map(|e| Variant { label: e, entry: e, constants: &[] }).collect();
         Self::with_variants(gpu, file, &variants)
     }
 
@@ -92,6 +107,22 @@ impl Shader {
         resources: &[(u32, wgpu::BindingResource<'_>)],
         threads: u64,
     ) {
+        let groups = dispatch_grid(threads.div_ceil(WORKGROUP), gpu.report.max_workgroups_per_dimension);
+        self.dispatch_workgroups(gpu, pass, entry, resources, groups);
+    }
+
+    /// Binds `resources` for the pipeline labelled `entry` and dispatches exactly `groups`
+    /// workgroups (x, y, z): for kernels whose workgroups are tiles of a 2D or batched
+    /// output rather than runs of 64 threads. The caller keeps each count within the
+    /// per-dimension limit.
+    pub fn dispatch_workgroups(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        entry: &str,
+        resources: &[(u32, wgpu::BindingResource<'_>)],
+        groups: [u32; 3],
+    ) {
         let pipeline = self.pipeline(entry);
         let entries: Vec<wgpu::BindGroupEntry<'_>> = resources
             .iter()
@@ -102,7 +133,7 @@ impl Shader {
             layout: &pipeline.get_bind_group_layout(0),
             entries: &entries,
         });
-        let [x, y, z] = dispatch_grid(threads.div_ceil(WORKGROUP), gpu.report.max_workgroups_per_dimension);
+        let [x, y, z] = groups;
         pass.set_pipeline(pipeline);
         pass.set_bind_group(0, &bind_group, &[]);
         pass.dispatch_workgroups(x, y, z);

@@ -7,6 +7,7 @@
 //! tensors the application can bind, and as host arrays on request.
 
 pub mod classical;
+pub mod network;
 mod error;
 pub mod tool;
 

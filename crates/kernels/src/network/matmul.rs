@@ -1,1 +1,375 @@
+//! The Linear layer `Y = X·Wᵀ + b` with fused epilogues (`shaders/matmul.wgsl`).
+//!
+//! Layouts (row-major f32): `x [M, K]`, `weight [N, K]` (PyTorch `Linear.weight`),
+//! `bias [N]`, `gamma [N]`, `y [M, N]`. `K` must be a multiple of 4 (rows are read as
+//! vec4); every network shape is. Leading batch dimensions fold into `M`.
+//!
+//! Two variants compute the same product, picked per adapter by [`MatmulVariant::for_profile`]:
+//! [`MatmulVariant::Registers`] on CPU rasterisers (lavapipe: 16x16 outputs per invocation,
+//! no workgroup memory) and [`MatmulVariant::Tiled`] on GPUs (64x64 workgroup tiles staged
+//! through workgroup memory).
 
+use crate::Shader;
+use bytemuck::{Pod, Zeroable};
+use s2smvs_runtime::{Gpu, GpuError, KernelProfile, Tensor};
+
+const FILE: &str = "matmul.wgsl";
+// Mirrors of the WGSL constants that shape the dispatch.
+const BLOCK: u64 = 16;
+const GROUP_SIDE: u64 = 8;
+const TILE: u64 = 64;
+
+const EPILOGUE_BIAS: u32 = 1;
+const EPILOGUE_GELU: u32 = 2;
+const EPILOGUE_RESIDUAL: u32 = 4;
+const EPILOGUE_GAMMA: u32 = 8;
+
+/// A tensor that does not fit the shape a kernel was asked to run with, or a shape the
+/// kernel does not support; says which kernel and what.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ShapeError {
+    pub kernel: &'static str,
+    pub message: String,
+}
+
+impl std::fmt::Display for ShapeError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}: {}", self.kernel, self.message)
+    }
+}
+
+impl std::error::Error for ShapeError {}
+
+/// Fails unless `tensor` holds at least `elements` f32 values.
+pub(crate) fn require_elements(
+    kernel: &'static str,
+    tensor: &Tensor,
+    elements: u64,
+    what: &str,
+) -> Result<(), ShapeError> {
+    if tensor.bytes < elements * 4 {
+        return Err(ShapeError {
+            kernel,
+            message: format!(
+                "`{}` ({what}) holds {} bytes, the shape needs {}",
+                tensor.name,
+                tensor.bytes,
+                elements * 4
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// Mean wall seconds of one run of `encode`: one warm-up run (pipeline compilation on
+/// first use), then `repeats` runs recorded into one pass and waited for. For the
+/// benchmarks (figures printed, never asserted).
+pub fn seconds_per_run(
+    gpu: &Gpu,
+    repeats: u32,
+    mut encode: impl FnMut(&mut wgpu::ComputePass<'_>),
+) -> Result<f64, GpuError> {
+    let mut schedule = s2smvs_runtime::Schedule::new(gpu, true);
+    schedule.stage("warm-up", |pass| {
+        encode(pass);
+        Ok(())
+    })?;
+    let start = std::time::Instant::now();
+    schedule.stage("timed", |pass| {
+        for _ in 0..repeats {
+            encode(pass);
+        }
+        Ok(())
+    })?;
+    Ok(start.elapsed().as_secs_f64() / repeats.max(1) as f64)
+}
+
+/// Which implementation of the product runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MatmulVariant {
+    /// One invocation per 16x16 block of `Y`, accumulated in registers from vec4 loads:
+    /// on CPU rasterisers every storage load is a scalar loop over the SIMD lanes, so
+    /// reuse per loaded value is what counts, and workgroup memory would not save loads.
+    Registers,
+    /// 64x64 tiles per 16x16-thread workgroup, `K` staged through workgroup memory.
+    Tiled,
+}
+
+impl MatmulVariant {
+    pub fn for_profile(profile: KernelProfile) -> Self {
+        match profile {
+            KernelProfile::Cpu => MatmulVariant::Registers,
+            KernelProfile::Gpu => MatmulVariant::Tiled,
+        }
+    }
+
+    fn entry(self) -> &'static str {
+        match self {
+            MatmulVariant::Registers => "matmul_registers",
+            MatmulVariant::Tiled => "matmul_tiled",
+        }
+    }
+}
+
+/// `M x K` times `(N x K)ᵀ`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MatmulShape {
+    pub rows: u32,
+    pub inner: u32,
+    pub cols: u32,
+}
+
+impl MatmulShape {
+    /// Multiply-adds times two.
+    pub fn flops(&self) -> f64 {
+        2.0 * self.rows as f64 * self.inner as f64 * self.cols as f64
+    }
+}
+
+/// What happens to each product `v = (X·Wᵀ)[m, n] + b[n]` before it is stored.
+#[derive(Clone, Copy)]
+pub enum Epilogue<'a> {
+    /// `y = v`.
+    Store,
+    /// `y = gelu(v)` (exact erf form).
+    Gelu,
+    /// `y ← y + gamma[n]·v` in place: `y` holds the residual on entry (LayerScale when
+    /// `gamma` is given, a plain residual add without it).
+    Residual { gamma: Option<&'a Tensor> },
+}
+
+/// The WGSL `Params` of matmul.wgsl.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+struct MatmulParams {
+    rows: u32,
+    inner: u32,
+    cols: u32,
+    epilogue: u32,
+}
+
+pub struct Matmul {
+    shader: Shader,
+    variant: MatmulVariant,
+    /// Bound in place of an absent bias or gamma (never read).
+    unused: Tensor,
+}
+
+impl Matmul {
+    /// The variant that suits the adapter.
+    pub fn new(gpu: &Gpu) -> Result<Self, GpuError> {
+        Self::with_variant(gpu, MatmulVariant::for_profile(gpu.profile()))
+    }
+
+    /// A given variant, whatever the adapter (both run everywhere; tests force each).
+    pub fn with_variant(gpu: &Gpu, variant: MatmulVariant) -> Result<Self, GpuError> {
+        Ok(Matmul {
+            shader: Shader::new(gpu, FILE, &[variant.entry()])?,
+            variant,
+            unused: gpu.zeros("matmul unused", 16)?,
+        })
+    }
+
+    pub fn variant(&self) -> MatmulVariant {
+        self.variant
+    }
+
+    /// GFLOP/s of `shape` with a bias (zero inputs; the arithmetic does not depend on
+    /// the values), averaged over `repeats` runs.
+    pub fn benchmark(&self, gpu: &Gpu, shape: MatmulShape, repeats: u32) -> Result<f64, GpuError> {
+        let (m, k, n) = (shape.rows as u64, shape.inner as u64, shape.cols as u64);
+        let x = gpu.zeros("bench x", m * k * 4)?;
+        let w = gpu.zeros("bench weight", n * k * 4)?;
+        let b = gpu.zeros("bench bias", n * 4)?;
+        let y = gpu.zeros("bench y", m * n * 4)?;
+        let seconds = seconds_per_run(gpu, repeats, |pass| {
+            self.encode(gpu, pass, shape, &x, &w, Some(&b), Epilogue::Store, &y).expect("benchmark shape fits");
+        })?;
+        Ok(shape.flops() / seconds / 1e9)
+    }
+
+    /// `y [M, N] = epilogue(x [M, K] · weight [N, K]ᵀ + bias)`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn encode(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        shape: MatmulShape,
+        x: &Tensor,
+        weight: &Tensor,
+        bias: Option<&Tensor>,
+        epilogue: Epilogue<'_>,
+        y: &Tensor,
+    ) -> Result<(), ShapeError> {
+        let MatmulShape { rows, inner, cols } = shape;
+        if inner % 4 != 0 {
+            return Err(ShapeError {
+                kernel: "matmul",
+                message: format!("inner dimension K = {inner} is not a multiple of 4"),
+            });
+        }
+        let (m, k, n) = (rows as u64, inner as u64, cols as u64);
+        require_elements("matmul", x, m * k, "x [M, K]")?;
+        require_elements("matmul", weight, n * k, "weight [N, K]")?;
+        require_elements("matmul", y, m * n, "y [M, N]")?;
+        if let Some(b) = bias {
+            require_elements("matmul", b, n, "bias [N]")?;
+        }
+        let mut flags = if bias.is_some() { EPILOGUE_BIAS } else { 0 };
+        let mut gamma = None;
+        match epilogue {
+            Epilogue::Store => {}
+            Epilogue::Gelu => flags |= EPILOGUE_GELU,
+            Epilogue::Residual { gamma: g } => {
+                flags |= EPILOGUE_RESIDUAL;
+                if let Some(g) = g {
+                    require_elements("matmul", g, n, "gamma [N]")?;
+                    flags |= EPILOGUE_GAMMA;
+                    gamma = Some(g);
+                }
+            }
+        }
+        if m == 0 || n == 0 {
+            return Ok(());
+        }
+        let params = gpu.uniform("matmul", &MatmulParams { rows, inner, cols, epilogue: flags });
+        let bindings = [
+            (0, params.as_entire_binding()),
+            (1, x.binding()),
+            (2, weight.binding()),
+            (3, bias.unwrap_or(&self.unused).binding()),
+            (4, gamma.unwrap_or(&self.unused).binding()),
+            (5, y.binding()),
+        ];
+        let entry = self.variant.entry();
+        match self.variant {
+            MatmulVariant::Registers => {
+                let side = GROUP_SIDE * BLOCK;
+                let threads = m.div_ceil(side) * n.div_ceil(side) * GROUP_SIDE * GROUP_SIDE;
+                self.shader.dispatch(gpu, pass, entry, &bindings, threads);
+            }
+            MatmulVariant::Tiled => {
+                let groups = [n.div_ceil(TILE) as u32, m.div_ceil(TILE) as u32, 1];
+                self.shader.dispatch_workgroups(gpu, pass, entry, &bindings, groups);
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::test_scenes::{self, assert_close, run};
+    use s2smvs_network::Tensor as HostTensor;
+    use s2smvs_reference::network::{gelu_erf, linear};
+
+    /// Deterministic values in [-1, 1) without structure that could hide index errors.
+    pub(crate) fn values(n: usize, seed: u32) -> Vec<f32> {
+        (0..n as u32)
+            .map(|i| {
+                let h = (i.wrapping_add(seed.wrapping_mul(0x9e37_79b9))).wrapping_mul(0x85eb_ca6b) ^ (i >> 7);
+                (h.wrapping_mul(0xc2b2_ae35) >> 8) as f32 / (1u32 << 23) as f32 - 1.0
+            })
+            .collect()
+    }
+
+    struct Case {
+        shape: MatmulShape,
+        x: Vec<f32>,
+        weight: Vec<f32>,
+        bias: Vec<f32>,
+        gamma: Vec<f32>,
+        residual: Vec<f32>,
+    }
+
+    impl Case {
+        fn new(rows: u32, inner: u32, cols: u32) -> Case {
+            let (m, k, n) = (rows as usize, inner as usize, cols as usize);
+            Case {
+                shape: MatmulShape { rows, inner, cols },
+                x: values(m * k, 1),
+                weight: values(n * k, 2),
+                bias: values(n, 3),
+                gamma: values(n, 4),
+                residual: values(m * n, 5),
+            }
+        }
+
+        /// The reference `x·Wᵀ + b` (f64 accumulation).
+        fn product(&self) -> Vec<f32> {
+            let MatmulShape { rows, inner, cols } = self.shape;
+            let x = HostTensor::new([rows as usize, inner as usize], self.x.clone());
+            let w = HostTensor::new([cols as usize, inner as usize], self.weight.clone());
+            let b = HostTensor::new([cols as usize], self.bias.clone());
+            linear(&x, &w, Some(&b)).data
+        }
+    }
+
+    /// Runs `case` with `epilogue` on `kernel`; `y` starts as the case's residual.
+    fn run_case(kernel: &Matmul, case: &Case, epilogue: &str) -> Vec<f32> {
+        let gpu = test_scenes::gpu();
+        let x = gpu.upload("x", &case.x).unwrap();
+        let w = gpu.upload("weight", &case.weight).unwrap();
+        let b = gpu.upload("bias", &case.bias).unwrap();
+        let g = gpu.upload("gamma", &case.gamma).unwrap();
+        let y = gpu.upload("y", &case.residual).unwrap();
+        let epilogue = match epilogue {
+            "store" => Epilogue::Store,
+            "gelu" => Epilogue::Gelu,
+            "residual" => Epilogue::Residual { gamma: None },
+            _ => Epilogue::Residual { gamma: Some(&g) },
+        };
+        run(gpu, |pass| kernel.encode(gpu, pass, case.shape, &x, &w, Some(&b), epilogue, &y).unwrap());
+        gpu.read::<f32>(&y).unwrap()
+    }
+
+    fn kernels() -> [Matmul; 2] {
+        let gpu = test_scenes::gpu();
+        [MatmulVariant::Registers, MatmulVariant::Tiled].map(|v| Matmul::with_variant(gpu, v).unwrap())
+    }
+
+    /// Sizes that cross every block, tile and workgroup edge of both variants (M = 77 and
+    /// N = 130 are neither multiples of 16 nor of 64, K = 68 is not a multiple of the
+    /// 16-deep K stage) plus a shape of a single output row and column.
+    #[test]
+    fn every_epilogue_matches_the_reference_on_awkward_sizes() {
+        for kernel in kernels() {
+            for (m, k, n) in [(77, 68, 130), (1, 4, 1), (130, 36, 65)] {
+                let case = Case::new(m, k, n);
+                let product = case.product();
+                // f32 accumulation over K terms of |x·w| ≤ 1 against an f64 reference: the
+                // error grows like √K·ulp of the partial sums (≤ K), so 2e-5·√K·max(1, |y|)
+                // covers K = 68 with a wide margin while an index error (O(1)) fails.
+                let tol = 2e-5 * (k as f32).sqrt();
+                let what = |e: &str| format!("{:?} {m}x{k}x{n} {e}", kernel.variant());
+                assert_close(&what("store"), &run_case(&kernel, &case, "store"), &product, tol, tol);
+                let gelu: Vec<f32> = product.iter().map(|v| gelu_erf(*v)).collect();
+                // GELU is 1-Lipschitz up to 1.13, and its approximation adds < 4e-7.
+                assert_close(&what("gelu"), &run_case(&kernel, &case, "gelu"), &gelu, tol, tol);
+                let plain: Vec<f32> = case.residual.iter().zip(&product).map(|(r, v)| r + v).collect();
+                assert_close(&what("residual"), &run_case(&kernel, &case, "residual"), &plain, tol, tol);
+                let n = n as usize;
+                let scaled: Vec<f32> = (0..plain.len()).map(|i| case.residual[i] + case.gamma[i % n] * product[i]).collect();
+                assert_close(&what("layer scale"), &run_case(&kernel, &case, "gamma"), &scaled, tol, tol);
+            }
+        }
+    }
+
+    #[test]
+    fn shapes_that_do_not_fit_are_refused_with_the_reason() {
+        let gpu = test_scenes::gpu();
+        let kernel = Matmul::with_variant(gpu, MatmulVariant::Tiled).unwrap();
+        let x = gpu.zeros("x", 4 * 6 * 8).unwrap();
+        let w = gpu.zeros("weight", 4 * 6 * 8).unwrap();
+        let y = gpu.zeros("y", 4 * 6 * 6).unwrap();
+        run(gpu, |pass| {
+            let odd = MatmulShape { rows: 6, inner: 6, cols: 6 };
+            let e = kernel.encode(gpu, pass, odd, &x, &w, None, Epilogue::Store, &y).unwrap_err();
+            assert!(e.message.contains("multiple of 4"), "{e}");
+            let big = MatmulShape { rows: 7, inner: 8, cols: 6 };
+            let e = kernel.encode(gpu, pass, big, &x, &w, None, Epilogue::Store, &y).unwrap_err();
+            assert!(e.message.contains("`x`"), "{e}");
+        });
+    }
+}

@@ -1,0 +1,1399 @@
+//! The S2S-MVS network (MODEL.md §5) on the GPU, composed from the kernels of
+//! `s2smvs_kernels::network` and the classical cost-volume kernels.
+//!
+//! Weights are uploaded (and convolution weights packed) once, one struct per block of
+//! the host model (`s2smvs_network`), each with forward methods that read like the math.
+//! Data flow of [`NetworkGpu::forward`] (V views of H x W, patch grid h x w, N = h·w):
+//! images → normalise → encoder tokens `[V, N, C]`; ray map → `ray_embed` → ray merge;
+//! normalised images → matcher `[V, 64, H/4, W/4]` → L2-normalised pixel-major features
+//! → global cost volume → per-view volumes `[V, T, 2h, 2w]` → `cost_embed` → cost merge;
+//! trunk (K steps `[V, N, 2C]`) → DPT head `[V, 5, H, W]` → per-pixel outputs.
+//!
+//! **Waiting on a kernel.** Fused attention (`s2smvs_kernels::network::attention`) is
+//! still empty in this tree, so [`Block::forward`] stops after its q/k path (norm1,
+//! qkv, per-head q/k LayerNorm, 2D RoPE) and returns [`EngineError::Input`] naming the
+//! kernel; the call that goes there, and the rest of the block (`proj` with the
+//! LayerScale residual epilogue, then [`Block::mlp_residual`]), are written out beside
+//! it. Everything else runs and is tested stage by stage against the CPU reference
+//! (`crates/s2smvs/tests/network_forward.rs`): the encoder's embedding, the matcher, the
+//! cost volumes, `cost_embed`, the ray map, `ray_embed`, both merges, the blocks' q/k
+//! path and MLP half, the DPT head with its LayerNorm, and the output activations.
+
+use crate::EngineError;
+use s2smvs_geometry::{
+    scene_scale, Camera, DepthRange, GeometryError, GlobalGrid, UV_CLAMP, Z_FLOOR_FRACTION,
+};
+use s2smvs_kernels::frustum_bounds::{FrustumBounds, FrustumParams};
+use s2smvs_kernels::global_cost_volume::{GpuFeatures, MultiViewCost, FEATURE_PAGES};
+use s2smvs_kernels::network::convolution::{
+    conv_output_size, Convolution, Fusion, ImageShape, OutputLayout, PackedWeights,
+};
+use s2smvs_kernels::network::elementwise::{Elementwise, OutputMaps};
+use s2smvs_kernels::network::layout::{Layout, Strides, TokenShape};
+use s2smvs_kernels::network::matmul::{Epilogue, Matmul, MatmulShape};
+use s2smvs_kernels::network::normalization::{NormAffine, Normalization, QkvShape, Rope};
+use s2smvs_kernels::network::pooling::Pooling;
+use s2smvs_kernels::network::resample::Resample;
+use s2smvs_kernels::ray_map::{upload_cameras, RayMap, RayMapParams};
+use s2smvs_kernels::view_volumes::{ViewVolumeParams, ViewVolumes};
+use s2smvs_network as host;
+use s2smvs_network::{
+    Config, Model, HEAD_OUT_CHANNELS, HEAD_SHUFFLE, MATCHER_CHANNELS, POS_EMBED_OFFSET, ROPE_BASE,
+    ROPE_OFFSET,
+};
+use s2smvs_runtime::{Gpu, GpuError, PagedTensor, Schedule, StageTiming, Tensor};
+
+use s2smvs_runtime::wgpu;
+
+type Pass<'p> = wgpu::ComputePass<'p>;
+
+/// Channel-first feature maps `[B, C, H, W]` on the GPU.
+pub struct Maps {
+    pub tensor: Tensor,
+    pub batch: u32,
+    pub channels: u32,
+    pub height: u32,
+    pub width: u32,
+}
+
+impl Maps {
+    fn zeros(
+        gpu: &Gpu,
+        name: &str,
+        batch: u32,
+        channels: u32,
+        height: u32,
+        width: u32,
+    ) -> Result<Maps, GpuError> {
+        let count = batch as u64 * channels as u64 * height as u64 * width as u64;
+        Ok(Maps { tensor: gpu.zeros(name, 4 * count)?, batch, channels, height, width })
+    }
+
+    pub fn shape(&self) -> ImageShape {
+        ImageShape { batch: self.batch, height: self.height, width: self.width }
+    }
+
+    pub fn count(&self) -> u64 {
+        self.batch as u64 * self.channels as u64 * self.height as u64 * self.width as u64
+    }
+}
+
+/// Token sequences `[B, N, C]` on the GPU.
+pub struct Tokens {
+    pub tensor: Tensor,
+    pub shape: TokenShape,
+}
+
+impl Tokens {
+    fn zeros(gpu: &Gpu, name: &str, batch: u32, tokens: u32, channels: u32) -> Result<Tokens, GpuError> {
+        let shape = TokenShape { batch, tokens, channels };
+        Ok(Tokens { tensor: gpu.zeros(name, 4 * shape.count())?, shape })
+    }
+
+    /// Uploads host tokens `[B, N, C]`.
+    pub fn upload(gpu: &Gpu, name: &str, t: &host::Tensor) -> Result<Tokens, GpuError> {
+        let [b, n, c] = t.dims();
+        Ok(Tokens {
+            tensor: gpu.upload(name, &t.data)?,
+            shape: TokenShape { batch: b as u32, tokens: n as u32, channels: c as u32 },
+        })
+    }
+
+    fn rows(&self) -> u32 {
+        self.shape.batch * self.shape.tokens
+    }
+}
+
+/// Every kernel family the network uses, compiled once per device.
+pub struct Kernels {
+    pub conv: Convolution,
+    pub pool: Pooling,
+    pub resample: Resample,
+    pub layout: Layout,
+    pub matmul: Matmul,
+    rays: RayMap,
+    frustum: FrustumBounds,
+    cost: MultiViewCost,
+    sampling: ViewVolumes,
+    pub norm: Normalization,
+    pub elementwise: Elementwise,
+}
+
+impl Kernels {
+    pub fn new(gpu: &Gpu) -> Result<Kernels, GpuError> {
+        Ok(Kernels {
+            conv: Convolution::new(gpu)?,
+            pool: Pooling::new(gpu)?,
+            resample: Resample::new(gpu)?,
+            layout: Layout::new(gpu)?,
+            matmul: Matmul::new(gpu)?,
+            rays: RayMap::new(gpu)?,
+            frustum: FrustumBounds::new(gpu)?,
+            cost: MultiViewCost::new(gpu)?,
+            sampling: ViewVolumes::new(gpu)?,
+            norm: Normalization::new(gpu)?,
+            elementwise: Elementwise::new(gpu)?,
+        })
+    }
+}
+
+fn upload(gpu: &Gpu, name: &str, t: &host::Tensor) -> Result<Tensor, GpuError> {
+    gpu.upload(name, &t.data)
+}
+
+fn shape_error(kernel: &str, e: impl std::fmt::Display) -> EngineError {
+    EngineError::Input(format!("{kernel}: {e}"))
+}
+
+// ---------------------------------------------------------------------------------------
+// Blocks.
+
+/// A convolution with its packed weights, bias, stride and padding.
+pub struct Conv {
+    pub weights: PackedWeights,
+    pub bias: Option<Tensor>,
+    pub stride: u32,
+    pub padding: u32,
+    /// Kept until the packing pass has run (the packing reads it).
+    _source: Tensor,
+}
+
+impl Conv {
+    pub fn new(
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        name: &str,
+        c: &host::Conv2d,
+    ) -> Result<Conv, GpuError> {
+        let [cout, cin, kh, _]: [usize; 4] = c.weight.dims();
+        let source = upload(gpu, name, &c.weight)?;
+        let weights = k.conv.pack_conv2d(gpu, pass, &source, cout as u32, cin as u32, kh as u32)?;
+        let bias = c.bias.as_ref().map(|b| upload(gpu, &format!("{name}.bias"), b)).transpose()?;
+        Ok(Conv { weights, bias, stride: c.stride as u32, padding: c.padding as u32, _source: source })
+    }
+
+    pub fn out_size(&self, h: u32, w: u32) -> (u32, u32) {
+        (
+            conv_output_size(h, self.weights.kernel, self.stride, self.padding),
+            conv_output_size(w, self.weights.kernel, self.stride, self.padding),
+        )
+    }
+
+    /// `relu_out(conv(relu_in(x)) + b + residual)`, channel-first.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward(
+        &self,
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        x: &Maps,
+        relu_input: bool,
+        relu_output: bool,
+        residual: Option<&Maps>,
+    ) -> Result<Maps, GpuError> {
+        let (h, w) = self.out_size(x.height, x.width);
+        let out = Maps::zeros(gpu, "conv out", x.batch, self.weights.out_channels, h, w)?;
+        let fusion = Fusion {
+            bias: self.bias.as_ref(),
+            relu_input,
+            relu_output,
+            residual: residual.map(|r| &r.tensor),
+            layout: OutputLayout::ChannelFirst,
+        };
+        k.conv.conv2d(
+            gpu,
+            pass,
+            &self.weights,
+            &x.tensor,
+            x.shape(),
+            self.stride,
+            self.padding,
+            &fusion,
+            &out.tensor,
+        );
+        Ok(out)
+    }
+
+    /// Patch embedding: the conv with token-major output `[B, Ho·Wo, Cout]`.
+    pub fn embed(&self, gpu: &Gpu, k: &Kernels, pass: &mut Pass<'_>, x: &Maps) -> Result<Tokens, GpuError> {
+        let (h, w) = self.out_size(x.height, x.width);
+        let out = Tokens::zeros(gpu, "embedded tokens", x.batch, h * w, self.weights.out_channels)?;
+        let fusion =
+            Fusion { bias: self.bias.as_ref(), layout: OutputLayout::TokenMajor, ..Fusion::default() };
+        k.conv.conv2d(
+            gpu,
+            pass,
+            &self.weights,
+            &x.tensor,
+            x.shape(),
+            self.stride,
+            self.padding,
+            &fusion,
+            &out.tensor,
+        );
+        Ok(out)
+    }
+}
+
+/// A transposed convolution, kernel = stride.
+pub struct ConvTranspose {
+    pub weights: PackedWeights,
+    pub bias: Option<Tensor>,
+    pub stride: u32,
+    _source: Tensor,
+}
+
+impl ConvTranspose {
+    pub fn new(
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        name: &str,
+        c: &host::ConvTranspose2d,
+    ) -> Result<ConvTranspose, GpuError> {
+        let [cin, cout, kh, _]: [usize; 4] = c.weight.dims();
+        let source = upload(gpu, name, &c.weight)?;
+        let weights = k.conv.pack_conv_transpose2d(gpu, pass, &source, cin as u32, cout as u32, kh as u32)?;
+        let bias = c.bias.as_ref().map(|b| upload(gpu, &format!("{name}.bias"), b)).transpose()?;
+        Ok(ConvTranspose { weights, bias, stride: c.stride as u32, _source: source })
+    }
+
+    pub fn forward(&self, gpu: &Gpu, k: &Kernels, pass: &mut Pass<'_>, x: &Maps) -> Result<Maps, GpuError> {
+        let s = self.stride;
+        let out = Maps::zeros(
+            gpu,
+            "conv_transpose out",
+            x.batch,
+            self.weights.out_channels,
+            x.height * s,
+            x.width * s,
+        )?;
+        k.conv.conv_transpose2d(
+            gpu,
+            pass,
+            &self.weights,
+            &x.tensor,
+            x.shape(),
+            self.bias.as_ref(),
+            &out.tensor,
+        );
+        Ok(out)
+    }
+}
+
+/// `y = x Wᵀ + b`.
+pub struct Linear {
+    pub weight: Tensor,
+    pub bias: Option<Tensor>,
+    pub in_features: u32,
+    pub out_features: u32,
+}
+
+impl Linear {
+    pub fn new(gpu: &Gpu, name: &str, l: &host::Linear) -> Result<Linear, GpuError> {
+        Ok(Linear {
+            weight: upload(gpu, name, &l.weight)?,
+            bias: l.bias.as_ref().map(|b| upload(gpu, &format!("{name}.bias"), b)).transpose()?,
+            in_features: l.in_features() as u32,
+            out_features: l.out_features() as u32,
+        })
+    }
+
+    /// `epilogue(x Wᵀ + b)` into a new tensor (`Store` or `Gelu`).
+    pub fn forward(
+        &self,
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        x: &Tokens,
+        epilogue: Epilogue<'_>,
+    ) -> Result<Tokens, EngineError> {
+        assert_eq!(x.shape.channels, self.in_features, "linear input width");
+        let y = Tokens::zeros(gpu, "linear out", x.shape.batch, x.shape.tokens, self.out_features)?;
+        let shape = MatmulShape { rows: x.rows(), inner: self.in_features, cols: self.out_features };
+        k.matmul
+            .encode(gpu, pass, shape, &x.tensor, &self.weight, self.bias.as_ref(), epilogue, &y.tensor)
+            .map_err(|e| shape_error("linear", e))?;
+        Ok(y)
+    }
+}
+
+/// `fc2(GELU(fc1 x))`.
+pub struct Mlp {
+    pub fc1: Linear,
+    pub fc2: Linear,
+}
+
+impl Mlp {
+    pub fn new(gpu: &Gpu, name: &str, m: &host::Mlp) -> Result<Mlp, GpuError> {
+        Ok(Mlp {
+            fc1: Linear::new(gpu, &format!("{name}.fc1"), &m.fc1)?,
+            fc2: Linear::new(gpu, &format!("{name}.fc2"), &m.fc2)?,
+        })
+    }
+
+    pub fn forward(
+        &self,
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        x: &Tokens,
+    ) -> Result<Tokens, EngineError> {
+        let hidden = self.fc1.forward(gpu, k, pass, x, Epilogue::Gelu)?;
+        self.fc2.forward(gpu, k, pass, &hidden, Epilogue::Store)
+    }
+
+    /// The ray and cost merges: `t = mlp(concat(t, other))`.
+    pub fn merge(
+        &self,
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        t: &Tokens,
+        other: &Tokens,
+    ) -> Result<Tokens, EngineError> {
+        let (a, b) = (t.shape, other.shape);
+        let both = Tokens::zeros(gpu, "merge input", a.batch, a.tokens, a.channels + b.channels)?;
+        k.layout.concat_channels(gpu, pass, &t.tensor, a, &other.tensor, b, &both.tensor);
+        self.forward(gpu, k, pass, &both)
+    }
+}
+
+/// LayerNorm over the last dimension.
+pub struct LayerNorm {
+    pub weight: Tensor,
+    pub bias: Tensor,
+    pub eps: f32,
+}
+
+impl LayerNorm {
+    pub fn new(gpu: &Gpu, name: &str, n: &host::LayerNorm) -> Result<LayerNorm, GpuError> {
+        Ok(LayerNorm {
+            weight: upload(gpu, &format!("{name}.weight"), &n.weight)?,
+            bias: upload(gpu, &format!("{name}.bias"), &n.bias)?,
+            eps: n.eps,
+        })
+    }
+
+    pub fn affine(&self) -> NormAffine<'_> {
+        NormAffine { weight: &self.weight, bias: &self.bias, eps: self.eps }
+    }
+
+    pub fn forward(
+        &self,
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        x: &Tokens,
+    ) -> Result<Tokens, EngineError> {
+        let s = x.shape;
+        let y = Tokens::zeros(gpu, "layer norm out", s.batch, s.tokens, s.channels)?;
+        k.norm
+            .layer_norm(gpu, pass, x.rows(), s.channels, self.affine(), &x.tensor, &y.tensor)
+            .map_err(|e| shape_error("layer_norm", e))?;
+        Ok(y)
+    }
+}
+
+/// Multi-head self-attention: fused `qkv` (rows q, k, v), optional per-head q/k
+/// LayerNorm, optional 2D RoPE, attention, `proj`.
+pub struct Attention {
+    pub qkv: Linear,
+    pub q_norm: Option<LayerNorm>,
+    pub k_norm: Option<LayerNorm>,
+    pub proj: Linear,
+    pub heads: u32,
+}
+
+impl Attention {
+    pub fn new(gpu: &Gpu, name: &str, a: &host::Attention) -> Result<Attention, GpuError> {
+        let norm = |n: &Option<host::LayerNorm>, what: &str| {
+            n.as_ref().map(|n| LayerNorm::new(gpu, &format!("{name}.{what}"), n)).transpose()
+        };
+        Ok(Attention {
+            qkv: Linear::new(gpu, &format!("{name}.qkv"), &a.qkv)?,
+            q_norm: norm(&a.q_norm, "q_norm")?,
+            k_norm: norm(&a.k_norm, "k_norm")?,
+            proj: Linear::new(gpu, &format!("{name}.proj"), &a.proj)?,
+            heads: a.heads as u32,
+        })
+    }
+
+    /// `qkv(x)` `[tokens, 3, heads, head_dim]` with the per-head q/k LayerNorm and, for a
+    /// frame block, 2D RoPE (patch grid `(h, w)`, positions row + 1 and column + 1)
+    /// applied in place: the attention kernel's input.
+    pub fn qkv_normed(
+        &self,
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        x: &Tokens,
+        rope: Option<(u32, u32)>,
+    ) -> Result<Tokens, EngineError> {
+        let qkv = self.qkv.forward(gpu, k, pass, x, Epilogue::Store)?;
+        let c = x.shape.channels;
+        let shape = QkvShape { tokens: x.rows(), heads: self.heads, head_dim: c / self.heads };
+        let norms = match (&self.q_norm, &self.k_norm) {
+            (Some(q), Some(kn)) => Some((q.affine(), kn.affine())),
+            _ => None,
+        };
+        let rope = rope.map(|(h, w)| Rope {
+            tokens_per_frame: h * w,
+            grid_width: w,
+            offset: ROPE_OFFSET as f32,
+            base: ROPE_BASE as f32,
+        });
+        k.norm
+            .qk_norm_rope(gpu, pass, shape, norms, rope, &qkv.tensor)
+            .map_err(|e| shape_error("qk_norm_rope", e))?;
+        Ok(qkv)
+    }
+}
+
+/// Pre-norm transformer block with LayerScale: `x += ls1·attn(norm1 x)`,
+/// `x += ls2·mlp(norm2 x)`.
+pub struct Block {
+    pub norm1: LayerNorm,
+    pub attn: Attention,
+    pub ls1: Tensor,
+    pub norm2: LayerNorm,
+    pub mlp: Mlp,
+    pub ls2: Tensor,
+}
+
+impl Block {
+    pub fn new(gpu: &Gpu, name: &str, b: &host::Block) -> Result<Block, GpuError> {
+        Ok(Block {
+            norm1: LayerNorm::new(gpu, &format!("{name}.norm1"), &b.norm1)?,
+            attn: Attention::new(gpu, &format!("{name}.attn"), &b.attn)?,
+            ls1: upload(gpu, &format!("{name}.ls1.gamma"), &b.ls1.gamma)?,
+            norm2: LayerNorm::new(gpu, &format!("{name}.norm2"), &b.norm2)?,
+            mlp: Mlp::new(gpu, &format!("{name}.mlp"), &b.mlp)?,
+            ls2: upload(gpu, &format!("{name}.ls2.gamma"), &b.ls2.gamma)?,
+        })
+    }
+
+    /// `x += ls2·mlp(norm2 x)` in place (the block's second half).
+    pub fn mlp_residual(
+        &self,
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        x: &Tokens,
+    ) -> Result<(), EngineError> {
+        let h = self.norm2.forward(gpu, k, pass, x)?;
+        let hidden = self.mlp.fc1.forward(gpu, k, pass, &h, Epilogue::Gelu)?;
+        let fc2 = &self.mlp.fc2;
+        let shape = MatmulShape { rows: x.rows(), inner: fc2.in_features, cols: fc2.out_features };
+        k.matmul
+            .encode(
+                gpu,
+                pass,
+                shape,
+                &hidden.tensor,
+                &fc2.weight,
+                fc2.bias.as_ref(),
+                Epilogue::Residual { gamma: Some(&self.ls2) },
+                &x.tensor,
+            )
+            .map_err(|e| shape_error("mlp fc2", e))
+    }
+
+    /// The whole block on `x` (left unchanged) as a new tensor: attention within
+    /// `groups` equal sequences (the views for the frame block, 1 for the global block),
+    /// RoPE over the patch grid when given. The attention itself waits on its kernel.
+    pub fn forward(
+        &self,
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        x: &Tokens,
+        groups: u32,
+        rope: Option<(u32, u32)>,
+    ) -> Result<Tokens, EngineError> {
+        let s = x.shape;
+        let out = Tokens::zeros(gpu, "block out", s.batch, s.tokens, s.channels)?;
+        let n = s.count() as u32;
+        let dense = Strides::dense(1, n, 0);
+        k.layout.strided_copy(gpu, pass, [1, 1, n], &x.tensor, dense, None, &out.tensor, dense);
+        let h = self.norm1.forward(gpu, k, pass, &out)?;
+        let _qkv = self.attn.qkv_normed(gpu, k, pass, &h, rope)?;
+        let _ = groups;
+        // attention(qkv) [rows, C] → proj with Epilogue::Residual { gamma: ls1 } into `out`,
+        // then self.mlp_residual(out): waits on s2smvs_kernels::network::attention.
+        Err(missing_kernels("attention"))
+    }
+}
+
+/// The DINOv2 encoder (MODEL.md §5.1).
+pub struct Encoder {
+    pub patch_embed: Conv,
+    pub cls_token: Tensor,
+    pub pos_embed: Tensor,
+    pub pos_grid: u32,
+    pub dim: u32,
+    pub blocks: Vec<Block>,
+    pub norm: LayerNorm,
+}
+
+impl Encoder {
+    pub fn new(gpu: &Gpu, k: &Kernels, pass: &mut Pass<'_>, e: &host::Encoder) -> Result<Encoder, GpuError> {
+        Ok(Encoder {
+            patch_embed: Conv::new(gpu, k, pass, "encoder.patch_embed.proj", &e.patch_embed)?,
+            cls_token: upload(gpu, "encoder.cls_token", &e.cls_token)?,
+            pos_embed: upload(gpu, "encoder.pos_embed", &e.pos_embed)?,
+            pos_grid: e.pos_grid as u32,
+            dim: e.cls_token.last_dim() as u32,
+            blocks: e
+                .blocks
+                .iter()
+                .enumerate()
+                .map(|(i, b)| Block::new(gpu, &format!("encoder.blocks.{i}"), b))
+                .collect::<Result<_, _>>()?,
+            norm: LayerNorm::new(gpu, "encoder.norm", &e.norm)?,
+        })
+    }
+
+    /// Patch embedding, cls token prepended, position embedding (bicubically resized)
+    /// added: `[V, 1 + N, C]`, the first block's input.
+    pub fn embed(
+        &self,
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        images: &Maps,
+    ) -> Result<Tokens, GpuError> {
+        let patches = self.patch_embed.embed(gpu, k, pass, images)?;
+        let (gh, gw) = self.patch_embed.out_size(images.height, images.width);
+        let c = self.dim;
+        let pos = gpu.zeros("resized pos_embed", 4 * (1 + (gh * gw) as u64) * c as u64)?;
+        k.resample.resize_bicubic_pos_embed(
+            gpu,
+            pass,
+            &self.pos_embed,
+            self.pos_grid,
+            c,
+            gh,
+            gw,
+            POS_EMBED_OFFSET,
+            &pos,
+        );
+        let out = Tokens::zeros(gpu, "encoder tokens (with cls)", images.batch, 1 + gh * gw, c)?;
+        k.layout.prepend_cls(
+            gpu,
+            pass,
+            &patches.tensor,
+            &self.cls_token,
+            Some(&pos),
+            patches.shape,
+            &out.tensor,
+        );
+        Ok(out)
+    }
+
+    /// Embedding, blocks (attention within each view), final norm, cls dropped: `[V, N, C]`.
+    pub fn forward(
+        &self,
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        images: &Maps,
+    ) -> Result<Tokens, EngineError> {
+        let mut x = self.embed(gpu, k, pass, images)?;
+        for b in &self.blocks {
+            x = b.forward(gpu, k, pass, &x, images.batch, None)?;
+        }
+        let x = self.norm.forward(gpu, k, pass, &x)?;
+        let s = x.shape;
+        let out = Tokens::zeros(gpu, "encoder tokens", s.batch, s.tokens - 1, s.channels)?;
+        k.layout.drop_cls(gpu, pass, &x.tensor, out.shape, &out.tensor);
+        Ok(out)
+    }
+}
+
+/// The looped trunk (MODEL.md §5.4): one frame block and one global block shared
+/// across `steps`.
+pub struct Trunk {
+    pub frame: Block,
+    pub global: Block,
+    pub steps: usize,
+}
+
+impl Trunk {
+    pub fn new(gpu: &Gpu, t: &host::Trunk) -> Result<Trunk, GpuError> {
+        Ok(Trunk {
+            frame: Block::new(gpu, "trunk.frame", &t.frame)?,
+            global: Block::new(gpu, "trunk.global", &t.global)?,
+            steps: t.steps,
+        })
+    }
+
+    /// Each step's `concat(frame out, global out)` `[V, N, 2C]`; the global block's
+    /// output feeds the next step.
+    pub fn forward(
+        &self,
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        tokens: &Tokens,
+        grid: (u32, u32),
+    ) -> Result<Vec<Tokens>, EngineError> {
+        let s = tokens.shape;
+        let mut steps = Vec::with_capacity(self.steps);
+        let mut owned: Option<Tokens> = None;
+        for _ in 0..self.steps {
+            let x = owned.as_ref().unwrap_or(tokens);
+            let frame = self.frame.forward(gpu, k, pass, x, s.batch, Some(grid))?;
+            // The global block sees all V·N tokens as one sequence: same memory.
+            let global = self.global.forward(gpu, k, pass, &frame, 1, None)?;
+            let both = Tokens::zeros(gpu, "trunk step", s.batch, s.tokens, 2 * s.channels)?;
+            k.layout.concat_channels(
+                gpu,
+                pass,
+                &frame.tensor,
+                frame.shape,
+                &global.tensor,
+                global.shape,
+                &both.tensor,
+            );
+            steps.push(both);
+            owned = Some(global);
+        }
+        Ok(steps)
+    }
+}
+
+fn missing_kernels(what: &str) -> EngineError {
+    EngineError::Input(format!(
+        "network {what}: waiting on the attention kernel \
+         (s2smvs_kernels::network::attention is empty in this build)"
+    ))
+}
+
+/// torchvision BasicBlock: `ReLU(conv2(ReLU(conv1 x)) + x)`.
+pub struct BasicBlock {
+    pub conv1: Conv,
+    pub conv2: Conv,
+}
+
+/// ResNet18 stem + layer1, BatchNorm folded at load.
+pub struct Matcher {
+    pub conv1: Conv,
+    pub layer1: Vec<BasicBlock>,
+}
+
+impl Matcher {
+    pub fn new(gpu: &Gpu, k: &Kernels, pass: &mut Pass<'_>, m: &host::Matcher) -> Result<Matcher, GpuError> {
+        let layer1 = m
+            .layer1
+            .iter()
+            .enumerate()
+            .map(|(i, b)| {
+                Ok(BasicBlock {
+                    conv1: Conv::new(gpu, k, pass, &format!("matcher.layer1.{i}.conv1"), &b.conv1)?,
+                    conv2: Conv::new(gpu, k, pass, &format!("matcher.layer1.{i}.conv2"), &b.conv2)?,
+                })
+            })
+            .collect::<Result<_, GpuError>>()?;
+        Ok(Matcher { conv1: Conv::new(gpu, k, pass, "matcher.conv1", &m.conv1)?, layer1 })
+    }
+
+    /// Normalised images `[V, 3, H, W]` → features `[V, 64, H/4, W/4]` (not yet L2-normalised).
+    pub fn forward(
+        &self,
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        images: &Maps,
+    ) -> Result<Maps, GpuError> {
+        let stem = self.conv1.forward(gpu, k, pass, images, false, true, None)?;
+        let (h, w) = (conv_output_size(stem.height, 3, 2, 1), conv_output_size(stem.width, 3, 2, 1));
+        let mut x = Maps::zeros(gpu, "matcher pooled", stem.batch, stem.channels, h, w)?;
+        k.pool.max_pool2d(gpu, pass, &stem.tensor, stem.shape(), stem.channels, 3, 2, 1, &x.tensor);
+        for b in &self.layer1 {
+            let y = b.conv1.forward(gpu, k, pass, &x, false, true, None)?;
+            x = b.conv2.forward(gpu, k, pass, &y, false, true, Some(&x))?;
+        }
+        Ok(x)
+    }
+}
+
+/// DPT residual conv unit: `x + conv2(ReLU(conv1(ReLU(x))))`.
+pub struct ResidualConvUnit {
+    pub conv1: Conv,
+    pub conv2: Conv,
+}
+
+impl ResidualConvUnit {
+    fn new(
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        name: &str,
+        u: &host::ResidualConvUnit,
+    ) -> Result<Self, GpuError> {
+        Ok(ResidualConvUnit {
+            conv1: Conv::new(gpu, k, pass, &format!("{name}.conv1"), &u.conv1)?,
+            conv2: Conv::new(gpu, k, pass, &format!("{name}.conv2"), &u.conv2)?,
+        })
+    }
+
+    pub fn forward(&self, gpu: &Gpu, k: &Kernels, pass: &mut Pass<'_>, x: &Maps) -> Result<Maps, GpuError> {
+        let y = self.conv1.forward(gpu, k, pass, x, true, true, None)?;
+        self.conv2.forward(gpu, k, pass, &y, false, false, Some(x))
+    }
+}
+
+/// DPT fusion: `[x + unit1(skip)]`, unit2, bilinear resize (align_corners), 1x1 `out_conv`.
+pub struct FusionBlock {
+    pub unit1: Option<ResidualConvUnit>,
+    pub unit2: ResidualConvUnit,
+    pub out_conv: Conv,
+}
+
+impl FusionBlock {
+    fn new(
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        name: &str,
+        f: &host::FeatureFusionBlock,
+    ) -> Result<Self, GpuError> {
+        Ok(FusionBlock {
+            unit1: f
+                .res_conf_unit1
+                .as_ref()
+                .map(|u| ResidualConvUnit::new(gpu, k, pass, &format!("{name}.resConfUnit1"), u))
+                .transpose()?,
+            unit2: ResidualConvUnit::new(gpu, k, pass, &format!("{name}.resConfUnit2"), &f.res_conf_unit2)?,
+            out_conv: Conv::new(gpu, k, pass, &format!("{name}.out_conv"), &f.out_conv)?,
+        })
+    }
+
+    pub fn forward(
+        &self,
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        x: &Maps,
+        skip: Option<&Maps>,
+        size: (u32, u32),
+    ) -> Result<Maps, GpuError> {
+        let summed;
+        let input = match skip {
+            Some(s) => {
+                let unit1 = self.unit1.as_ref().expect("a fusion block with a skip input has resConfUnit1");
+                let u = unit1.forward(gpu, k, pass, s)?;
+                let out = Maps::zeros(gpu, "fusion sum", x.batch, x.channels, x.height, x.width)?;
+                add(gpu, k, pass, &u, x, &out);
+                summed = out;
+                &summed
+            }
+            None => x,
+        };
+        let y = self.unit2.forward(gpu, k, pass, input)?;
+        let r = Maps::zeros(gpu, "fusion resized", y.batch, y.channels, size.0, size.1)?;
+        k.resample.resize_bilinear(
+            gpu,
+            pass,
+            &y.tensor,
+            y.shape(),
+            y.channels,
+            size.0,
+            size.1,
+            true,
+            &r.tensor,
+        );
+        self.out_conv.forward(gpu, k, pass, &r, false, false, None)
+    }
+}
+
+/// `out = a + b`, all of one shape (a strided copy with an addend).
+fn add(gpu: &Gpu, k: &Kernels, pass: &mut Pass<'_>, a: &Maps, b: &Maps, out: &Maps) {
+    let n = a.count() as u32;
+    let dense = Strides::dense(1, n, 0);
+    k.layout.strided_copy(
+        gpu,
+        pass,
+        [1, 1, n],
+        &a.tensor,
+        dense,
+        Some((&b.tensor, dense)),
+        &out.tensor,
+        dense,
+    );
+}
+
+/// One of the head's resize layers.
+pub enum Resize {
+    Up(ConvTranspose),
+    Identity,
+    Down(Conv),
+}
+
+/// The DA2-style DPT head.
+pub struct Head {
+    /// LayerNorm(2·dim), eps 1e-5, applied to each of the four inputs.
+    pub norm: LayerNorm,
+    pub projects: Vec<Conv>,
+    pub resize_layers: Vec<Resize>,
+    pub layer_rn: Vec<Conv>,
+    /// Index 0 = refinenet1.
+    pub refinenets: Vec<FusionBlock>,
+    pub proj: Conv,
+    /// 1-based trunk steps feeding the four levels.
+    pub steps: [usize; 4],
+}
+
+impl Head {
+    pub fn new(gpu: &Gpu, k: &Kernels, pass: &mut Pass<'_>, h: &host::DptHead) -> Result<Head, GpuError> {
+        let mut projects = Vec::new();
+        let mut resize_layers = Vec::new();
+        let mut layer_rn = Vec::new();
+        for i in 0..4 {
+            projects.push(Conv::new(gpu, k, pass, &format!("head.projects.{i}"), &h.projects[i])?);
+            resize_layers.push(match &h.resize_layers[i] {
+                host::Resize::Up(t) => {
+                    Resize::Up(ConvTranspose::new(gpu, k, pass, &format!("head.resize_layers.{i}"), t)?)
+                }
+                host::Resize::Identity => Resize::Identity,
+                host::Resize::Down(c) => {
+                    Resize::Down(Conv::new(gpu, k, pass, &format!("head.resize_layers.{i}"), c)?)
+                }
+            });
+            layer_rn.push(Conv::new(
+                gpu,
+                k,
+                pass,
+                &format!("head.scratch.layer{}_rn", i + 1),
+                &h.layer_rn[i],
+            )?);
+        }
+        let refinenets = h
+            .refinenets
+            .iter()
+            .enumerate()
+            .map(|(i, f)| FusionBlock::new(gpu, k, pass, &format!("head.scratch.refinenet{}", i + 1), f))
+            .collect::<Result<_, _>>()?;
+        Ok(Head {
+            norm: LayerNorm::new(gpu, "head.norm", &h.norm)?,
+            projects,
+            resize_layers,
+            layer_rn,
+            refinenets,
+            proj: Conv::new(gpu, k, pass, "head.proj", &h.proj)?,
+            steps: h.steps,
+        })
+    }
+
+    /// The head on the trunk's step outputs (all K; it picks `steps`): `[V, 5, H, W]`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward(
+        &self,
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        steps: &[Tokens],
+        grid: (u32, u32),
+        height: u32,
+        width: u32,
+    ) -> Result<Maps, EngineError> {
+        let normed = self
+            .steps
+            .iter()
+            .map(|&i| self.norm.forward(gpu, k, pass, &steps[i - 1]))
+            .collect::<Result<Vec<_>, _>>()?;
+        let normed = [&normed[0], &normed[1], &normed[2], &normed[3]];
+        Ok(self.forward_normed(gpu, k, pass, normed, grid, height, width)?)
+    }
+
+    /// The head on its four inputs *after* the head's LayerNorm (`[V, N, 2C]` each, in
+    /// level order): `[V, 5, H, W]`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_normed(
+        &self,
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        normed: [&Tokens; 4],
+        grid: (u32, u32),
+        height: u32,
+        width: u32,
+    ) -> Result<Maps, GpuError> {
+        let mut levels = Vec::with_capacity(4);
+        for (i, t) in normed.iter().enumerate() {
+            let s = t.shape;
+            let image = Maps {
+                tensor: gpu.zeros("head level input", 4 * s.count())?,
+                batch: s.batch,
+                channels: s.channels,
+                height: grid.0,
+                width: grid.1,
+            };
+            k.layout.tokens_to_image(gpu, pass, &t.tensor, s, &image.tensor);
+            let x = self.projects[i].forward(gpu, k, pass, &image, false, false, None)?;
+            let x = match &self.resize_layers[i] {
+                Resize::Up(t) => t.forward(gpu, k, pass, &x)?,
+                Resize::Identity => x,
+                Resize::Down(c) => c.forward(gpu, k, pass, &x, false, false, None)?,
+            };
+            levels.push(self.layer_rn[i].forward(gpu, k, pass, &x, false, false, None)?);
+        }
+        let size = |m: &Maps| (m.height, m.width);
+        let r = &self.refinenets;
+        let path4 = r[3].forward(gpu, k, pass, &levels[3], None, size(&levels[2]))?;
+        let path3 = r[2].forward(gpu, k, pass, &path4, Some(&levels[2]), size(&levels[1]))?;
+        let path2 = r[1].forward(gpu, k, pass, &path3, Some(&levels[1]), size(&levels[0]))?;
+        let quarter = (height / HEAD_SHUFFLE as u32, width / HEAD_SHUFFLE as u32);
+        let path1 = r[0].forward(gpu, k, pass, &path2, Some(&levels[0]), quarter)?;
+        let p = self.proj.forward(gpu, k, pass, &path1, false, false, None)?;
+        let f = HEAD_SHUFFLE as u32;
+        let out = Maps::zeros(gpu, "head output", p.batch, HEAD_OUT_CHANNELS as u32, height, width)?;
+        k.resample.pixel_shuffle(gpu, pass, &p.tensor, p.shape(), HEAD_OUT_CHANNELS as u32, f, &out.tensor);
+        Ok(out)
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// The network.
+
+/// The whole network's weights on the GPU.
+pub struct NetworkGpu {
+    pub kernels: Kernels,
+    pub config: Config,
+    pub encoder: Encoder,
+    pub matcher: Matcher,
+    pub ray_embed: Conv,
+    pub ray_merge: Mlp,
+    pub cost_embed: Conv,
+    pub cost_merge: Mlp,
+    pub trunk: Trunk,
+    pub head: Head,
+}
+
+/// Per-pixel outputs on the GPU (MODEL.md §5.6).
+pub struct NetworkMaps {
+    pub views: u32,
+    pub height: u32,
+    pub width: u32,
+    /// `[V, H, W]`.
+    pub depth: Tensor,
+    /// `[V, H, W, 3]` world points `c + D·d`.
+    pub points: Tensor,
+    /// `[V, H, W, 3]` the head's own point map.
+    pub points_head: Tensor,
+    /// `[V, H, W]` `Σ = 1 + exp(u)`.
+    pub confidence: Tensor,
+    pub stages: Vec<StageTiming>,
+}
+
+/// The same on the host.
+pub struct HostNetworkMaps {
+    pub depth: Vec<f32>,
+    pub points: Vec<f32>,
+    pub points_head: Vec<f32>,
+    pub confidence: Vec<f32>,
+}
+
+impl NetworkMaps {
+    pub fn read(&self, gpu: &Gpu) -> Result<HostNetworkMaps, GpuError> {
+        Ok(HostNetworkMaps {
+            depth: gpu.read(&self.depth)?,
+            points: gpu.read(&self.points)?,
+            points_head: gpu.read(&self.points_head)?,
+            confidence: gpu.read(&self.confidence)?,
+        })
+    }
+}
+
+/// Images and cameras of one forward pass, uploaded.
+pub struct Inputs {
+    pub views: u32,
+    pub height: u32,
+    pub width: u32,
+    /// Normalised images `[V, 3, H, W]`.
+    pub normalised: Maps,
+    pub cameras: Tensor,
+    pub host_cameras: Vec<Camera>,
+}
+
+impl NetworkGpu {
+    /// Uploads (and packs) every weight of `model` once.
+    pub fn new(gpu: &Gpu, model: &Model) -> Result<NetworkGpu, EngineError> {
+        let kernels = Kernels::new(gpu)?;
+        let mut schedule = Schedule::new(gpu, false);
+        let k = &kernels;
+        let (encoder, matcher, ray_embed, ray_merge, cost_embed, cost_merge, trunk, head) =
+            schedule.stage("upload weights", |pass| {
+                Ok((
+                    Encoder::new(gpu, k, pass, &model.encoder)?,
+                    Matcher::new(gpu, k, pass, &model.matcher)?,
+                    Conv::new(gpu, k, pass, "ray_embed.proj", &model.ray_embed)?,
+                    Mlp::new(gpu, "ray_merge", &model.ray_merge)?,
+                    Conv::new(gpu, k, pass, "cost_embed.proj", &model.cost_embed)?,
+                    Mlp::new(gpu, "cost_merge", &model.cost_merge)?,
+                    Trunk::new(gpu, &model.trunk)?,
+                    Head::new(gpu, k, pass, &model.head)?,
+                ))
+            })?;
+        gpu.wait()?;
+        Ok(NetworkGpu {
+            config: model.config.clone(),
+            encoder,
+            matcher,
+            ray_embed,
+            ray_merge,
+            cost_embed,
+            cost_merge,
+            trunk,
+            head,
+            kernels,
+        })
+    }
+
+    /// Checks sizes (MODEL.md §0) and uploads images `[V, 3, H, W]` in [0, 1] (normalised on
+    /// the GPU) and cameras (rebased on view 0, at processing size).
+    pub fn inputs(
+        &self,
+        schedule: &mut Schedule<'_>,
+        images: &[f32],
+        cameras: &[Camera],
+    ) -> Result<Inputs, EngineError> {
+        let gpu = schedule.gpu();
+        let first = cameras.first().ok_or_else(|| EngineError::Input("no views".into()))?;
+        let (w, h) = (first.width, first.height);
+        for (i, c) in cameras.iter().enumerate() {
+            c.validate(i)?;
+            if (c.width, c.height) != (w, h) {
+                return Err(EngineError::Input(format!(
+                    "view {i} is {}x{}, view 0 is {w}x{h}",
+                    c.width, c.height
+                )));
+            }
+        }
+        let multiple = 2 * self.config.patch as u32;
+        if h % multiple != 0 || w % multiple != 0 || h % 4 != 0 || w % 4 != 0 {
+            return Err(EngineError::Input(format!(
+                "processing size {w}x{h}: the network needs multiples of {multiple} in both sides"
+            )));
+        }
+        let v = cameras.len() as u32;
+        if images.len() != 3 * (v * w * h) as usize {
+            return Err(EngineError::Input(format!(
+                "{} image values for {v} views of 3x{h}x{w}",
+                images.len()
+            )));
+        }
+        let raw = gpu.upload("images", images)?;
+        let normalised = Maps::zeros(gpu, "normalised images", v, 3, h, w)?;
+        let k = &self.kernels;
+        schedule.stage("inputs", |pass| {
+            k.layout.normalise_images(gpu, pass, &raw, normalised.shape(), &normalised.tensor);
+            Ok(())
+        })?;
+        Ok(Inputs {
+            views: v,
+            height: h,
+            width: w,
+            normalised,
+            cameras: upload_cameras(gpu, cameras)?,
+            host_cameras: cameras.to_vec(),
+        })
+    }
+
+    /// Patch grid `(h, w)` = `(H/14, W/14)`.
+    pub fn grid(&self, inputs: &Inputs) -> (u32, u32) {
+        let p = self.config.patch as u32;
+        (inputs.height / p, inputs.width / p)
+    }
+
+    /// Encoder embedding (before the blocks): `[V, 1 + N, C]`.
+    pub fn encoder_embedding(
+        &self,
+        schedule: &mut Schedule<'_>,
+        inputs: &Inputs,
+    ) -> Result<Tokens, EngineError> {
+        let gpu = schedule.gpu();
+        let k = &self.kernels;
+        Ok(schedule.stage("encoder", |pass| self.encoder.embed(gpu, k, pass, &inputs.normalised))?)
+    }
+
+    /// Matcher features `[V, 64, H/4, W/4]`.
+    pub fn matcher(&self, schedule: &mut Schedule<'_>, inputs: &Inputs) -> Result<Maps, EngineError> {
+        let gpu = schedule.gpu();
+        let k = &self.kernels;
+        Ok(schedule.stage("matcher", |pass| self.matcher.forward(gpu, k, pass, &inputs.normalised))?)
+    }
+
+    /// Per-view cost volumes `[V, T, 2H/14, 2W/14]` from the matcher's raw features
+    /// (MODEL.md §3, network mode) through the classical kernels: L2-normalised
+    /// pixel-major features, frustum box, global volume, per-view sampling.
+    pub fn cost_volumes(
+        &self,
+        schedule: &mut Schedule<'_>,
+        inputs: &Inputs,
+        features: &Maps,
+        range: &DepthRange,
+    ) -> Result<Maps, EngineError> {
+        let gpu = schedule.gpu();
+        let k = &self.kernels;
+        let t = self.config.hypotheses as u32;
+        let (v, fw, fh) = (inputs.views, features.width, features.height);
+        let c = features.channels;
+        assert_eq!(c as usize, MATCHER_CHANNELS);
+        let view_bytes = 4 * (c * fw * fh) as u64;
+        let per_page = gpu.items_per_binding(view_bytes).min(v as usize);
+        if per_page == 0 || (v as usize).div_ceil(per_page) > FEATURE_PAGES {
+            return Err(GpuError::TensorTooLarge {
+                name: "matching features".into(),
+                bytes: view_bytes * v as u64,
+                limit: gpu.report.max_storage_binding * FEATURE_PAGES as u64,
+            }
+            .into());
+        }
+        let mut pages = Vec::new();
+        for first in (0..v).step_by(per_page) {
+            let n = (v - first).min(per_page as u32);
+            pages.push((
+                first,
+                n,
+                gpu.zeros(&format!("matching features[page {}]", pages.len()), view_bytes * n as u64)?,
+            ));
+        }
+        let depths: Vec<f32> = range.hypotheses(t as usize).iter().map(|d| *d as f32).collect();
+        let depths = gpu.upload("depths", &depths)?;
+        let bounds = FrustumBounds::accumulator(gpu)?;
+        let fp = FrustumParams {
+            views: v,
+            feature_width: fw,
+            feature_height: fh,
+            hypotheses: t,
+            z_floor: (Z_FLOOR_FRACTION * range.min) as f32,
+            uv_clamp: UV_CLAMP as f32,
+            _pad: [0; 2],
+        };
+        schedule.stage("cost volume", |pass| {
+            for (first, n, page) in &pages {
+                let shape = ImageShape { batch: *n, height: fh, width: fw };
+                k.layout.normalise_features(gpu, pass, &features.tensor, *first, shape, c, page);
+            }
+            k.frustum.encode(gpu, pass, &fp, &inputs.cameras, &depths, &bounds);
+            Ok(())
+        })?;
+        let frustum = FrustumBounds::decode(&gpu.read::<u32>(&bounds)?)?;
+        let grid = GlobalGrid::new(frustum, &inputs.host_cameras[0], t as usize);
+        let gpu_features = GpuFeatures {
+            tensor: PagedTensor {
+                pages: pages.into_iter().map(|(_, _, p)| p).collect(),
+                items_per_page: per_page,
+            },
+            views: v,
+            width: fw,
+            height: fh,
+        };
+        let p = self.config.patch as u32;
+        let (hc, wc) = (2 * inputs.height / p, 2 * inputs.width / p);
+        let costs = gpu.zeros("global cost volume", 4 * grid.cell_count() as u64)?;
+        let volumes = Maps::zeros(gpu, "per-view cost volumes", v, t, hc, wc)?;
+        schedule.stage("cost volume", |pass| {
+            k.cost.global(gpu, pass, &grid, &gpu_features, &inputs.cameras, &costs);
+            let vp = ViewVolumeParams::new(&grid, 0, v, wc, hc, t);
+            k.sampling.encode(gpu, pass, &vp, &inputs.cameras, &depths, &costs, &volumes.tensor);
+            Ok(())
+        })?;
+        Ok(volumes)
+    }
+
+    /// Ray map `[V, 6, H, W]` (origins divided by the scene scale, MODEL.md §2).
+    pub fn ray_map(&self, schedule: &mut Schedule<'_>, inputs: &Inputs) -> Result<Maps, EngineError> {
+        let gpu = schedule.gpu();
+        // As the reference: no baseline (pure rotation with a user range) gives s = 1.
+        let scale = match scene_scale(&inputs.host_cameras) {
+            Ok(s) => s,
+            Err(GeometryError::NoBaseline { .. }) => 1.0,
+            Err(e) => return Err(e.into()),
+        };
+        let rays = Maps::zeros(gpu, "ray map", inputs.views, 6, inputs.height, inputs.width)?;
+        let p = RayMapParams {
+            width: inputs.width,
+            height: inputs.height,
+            views: inputs.views,
+            inverse_scale: (1.0 / scale) as f32,
+        };
+        let k = &self.kernels;
+        schedule.stage("ray map", |pass| {
+            k.rays.rays(gpu, pass, &p, &inputs.cameras, &rays.tensor);
+            Ok(())
+        })?;
+        Ok(rays)
+    }
+
+    /// `ray_merge(concat(encoder tokens, ray_embed(rays)))`: `[V, N, C]`.
+    pub fn ray_tokens(
+        &self,
+        schedule: &mut Schedule<'_>,
+        encoder_tokens: &Tokens,
+        rays: &Maps,
+    ) -> Result<Tokens, EngineError> {
+        let gpu = schedule.gpu();
+        let k = &self.kernels;
+        Ok(schedule.stage("ray tokens", |pass| {
+            let r = self.ray_embed.embed(gpu, k, pass, rays)?;
+            self.ray_merge.merge(gpu, k, pass, encoder_tokens, &r).map_err(gpu_error)
+        })?)
+    }
+
+    /// `cost_merge(concat(ray tokens, cost_embed(volumes)))`: `[V, N, C]`, the trunk's input.
+    pub fn cost_tokens(
+        &self,
+        schedule: &mut Schedule<'_>,
+        ray_tokens: &Tokens,
+        volumes: &Maps,
+    ) -> Result<Tokens, EngineError> {
+        let gpu = schedule.gpu();
+        let k = &self.kernels;
+        Ok(schedule.stage("cost tokens", |pass| {
+            let c = self.cost_embed.embed(gpu, k, pass, volumes)?;
+            self.cost_merge.merge(gpu, k, pass, ray_tokens, &c).map_err(gpu_error)
+        })?)
+    }
+
+    /// The head from its four inputs after the head's LayerNorm: `[V, 5, H, W]`.
+    pub fn head_normed(
+        &self,
+        schedule: &mut Schedule<'_>,
+        inputs: &Inputs,
+        normed: [&Tokens; 4],
+    ) -> Result<Maps, EngineError> {
+        let gpu = schedule.gpu();
+        let k = &self.kernels;
+        let grid = self.grid(inputs);
+        Ok(schedule.stage("head", |pass| {
+            self.head.forward_normed(gpu, k, pass, normed, grid, inputs.height, inputs.width)
+        })?)
+    }
+
+    /// The head on the trunk's step outputs: `[V, 5, H, W]`.
+    pub fn head(
+        &self,
+        schedule: &mut Schedule<'_>,
+        inputs: &Inputs,
+        steps: &[Tokens],
+    ) -> Result<Maps, EngineError> {
+        let gpu = schedule.gpu();
+        let k = &self.kernels;
+        let grid = self.grid(inputs);
+        schedule.stage("head", |pass| {
+            Ok(self.head.forward(gpu, k, pass, steps, grid, inputs.height, inputs.width))
+        })?
+    }
+
+    /// The encoder `[V, N, C]`.
+    pub fn encoder(&self, schedule: &mut Schedule<'_>, inputs: &Inputs) -> Result<Tokens, EngineError> {
+        let gpu = schedule.gpu();
+        let k = &self.kernels;
+        schedule.stage("encoder", |pass| Ok(self.encoder.forward(gpu, k, pass, &inputs.normalised)))?
+    }
+
+    /// The trunk's K step outputs `[V, N, 2C]` from the cost tokens.
+    pub fn trunk(
+        &self,
+        schedule: &mut Schedule<'_>,
+        inputs: &Inputs,
+        tokens: &Tokens,
+    ) -> Result<Vec<Tokens>, EngineError> {
+        let gpu = schedule.gpu();
+        let k = &self.kernels;
+        let grid = self.grid(inputs);
+        schedule.stage("trunk", |pass| Ok(self.trunk.forward(gpu, k, pass, tokens, grid)))?
+    }
+
+    /// Per-pixel outputs from the head's channels (MODEL.md §5.6).
+    pub fn outputs(
+        &self,
+        schedule: &mut Schedule<'_>,
+        inputs: &Inputs,
+        head_output: &Maps,
+        range: &DepthRange,
+    ) -> Result<NetworkMaps, EngineError> {
+        let gpu = schedule.gpu();
+        let (v, h, w) = (inputs.views, inputs.height, inputs.width);
+        let plane = 4 * (v * h * w) as u64;
+        let depth = gpu.zeros("network depth", plane)?;
+        let points = gpu.zeros("network points", 3 * plane)?;
+        let points_head = gpu.zeros("network points_head", 3 * plane)?;
+        let confidence = gpu.zeros("network confidence", plane)?;
+        let k = &self.kernels;
+        schedule.stage("outputs", |pass| {
+            let maps = OutputMaps {
+                depth: &depth,
+                points: &points,
+                points_head: &points_head,
+                confidence: &confidence,
+            };
+            k.elementwise
+                .outputs(gpu, pass, v, h, w, range, &head_output.tensor, &inputs.cameras, maps)
+                .map_err(|e| gpu_error(shape_error("outputs", e)))
+        })?;
+        Ok(NetworkMaps {
+            views: v,
+            height: h,
+            width: w,
+            depth,
+            points,
+            points_head,
+            confidence,
+            stages: vec![],
+        })
+    }
+
+    /// The whole forward pass: images `[V, 3, H, W]` in [0, 1], cameras rebased on view 0
+    /// at processing size, the hypotheses' depth range. Stages (timed when `timed`):
+    /// encoder, matcher, cost volume, trunk, head.
+    ///
+    /// Until the attention kernel lands this stops at the first encoder block with an
+    /// error that names it.
+    pub fn forward(
+        &self,
+        gpu: &Gpu,
+        images: &[f32],
+        cameras: &[Camera],
+        range: &DepthRange,
+        timed: bool,
+    ) -> Result<NetworkMaps, EngineError> {
+        let mut schedule = Schedule::new(gpu, timed);
+        let inputs = self.inputs(&mut schedule, images, cameras)?;
+        let encoder_tokens = self.encoder(&mut schedule, &inputs)?;
+        let features = self.matcher(&mut schedule, &inputs)?;
+        let volumes = self.cost_volumes(&mut schedule, &inputs, &features, range)?;
+        let rays = self.ray_map(&mut schedule, &inputs)?;
+        let ray_tokens = self.ray_tokens(&mut schedule, &encoder_tokens, &rays)?;
+        let cost_tokens = self.cost_tokens(&mut schedule, &ray_tokens, &volumes)?;
+        let steps = self.trunk(&mut schedule, &inputs, &cost_tokens)?;
+        let head = self.head(&mut schedule, &inputs, &steps)?;
+        let mut maps = self.outputs(&mut schedule, &inputs, &head, range)?;
+        gpu.wait()?;
+        maps.stages = schedule.stages;
+        Ok(maps)
+    }
+}
+
+/// Seconds per stage name, summed, in order of first appearance.
+pub fn stage_totals(stages: &[StageTiming]) -> Vec<(String, f64)> {
+    let mut out: Vec<(String, f64)> = Vec::new();
+    for s in stages {
+        match out.iter_mut().find(|(n, _)| *n == s.name) {
+            Some((_, t)) => *t += s.seconds,
+            None => out.push((s.name.clone(), s.seconds)),
+        }
+    }
+    out
+}
+
+fn gpu_error(e: EngineError) -> GpuError {
+    match e {
+        EngineError::Gpu(g) => g,
+        other => GpuError::Validation { stage: "network".into(), message: other.to_string() },
+    }
+}
