@@ -495,7 +495,7 @@ fn bad_inputs_are_refused_naming_the_file() {
 }
 
 #[test]
-fn weights_are_answered_with_a_clear_error() {
+fn unreadable_weights_are_refused_naming_the_file() {
     let out = fresh_dir("weights").join("out");
     let scene = small_scene();
     let (code, _, stderr) = binary(&[
@@ -511,7 +511,7 @@ fn weights_are_answered_with_a_clear_error() {
     ]);
     assert_eq!(code, Some(1));
     assert!(
-        stderr[0].contains("--weights model.safetensors") && stderr[0].contains("not available"),
+        stderr[0].contains("--weights model.safetensors") && stderr[0].contains("model.safetensors:"),
         "{stderr:?}"
     );
     assert!(!out.exists());

@@ -88,7 +88,11 @@ const RECONSTRUCT: CommandSpec = CommandSpec {
             "depth range in the model's units for every chunk (default: from the sparse points the \
              chunk's views see, else from the camera baselines, MODEL.md §1)",
         ),
-        flag("--weights", &["FILE"], "network weights (the network mode is not available in this build yet)"),
+        flag(
+            "--weights",
+            &["FILE"],
+            "S2S-MVS weights (safetensors, MODEL.md §6): run the network instead of the classical mode",
+        ),
         flag("--overwrite", &[], "write into a non-empty --out, replacing files of the same names"),
         flag("--no-colmap", &[], "do not write the COLMAP dense workspace colmap/"),
     ],

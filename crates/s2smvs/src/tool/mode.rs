@@ -1,37 +1,45 @@
 //! The reconstruction mode: the one place where it is chosen, and what each mode does
-//! with a chunk. Today only the weight-free classical mode exists (MODEL.md §3-§4); the
-//! network (§5) will be another variant chosen here when `--weights` is given, and it
-//! will take its depth range from MODEL.md §1 or the user, never from sparse points.
+//! with a chunk. Without weights: the weight-free classical mode (MODEL.md §3-§4). With
+//! `--weights`: the network (§5), which takes its depth range from MODEL.md §1 or the
+//! user, never from sparse points (its depth activation is defined on that range), and
+//! whose confidence Σ is written for every pixel, never used to mask depth.
 
 use super::ToolError;
 use crate::classical::{Classical, ClassicalSettings, Views};
+use crate::network::{stage_totals, NetworkGpu};
 use crate::{EngineError, Gpu};
 use s2smvs_geometry::DepthRange;
 use std::path::Path;
 
 pub enum Engine {
     Classical { kernels: Classical, settings: ClassicalSettings },
+    Network { network: NetworkGpu, config: serde_json::Value },
 }
 
 /// One chunk's results at processing size, `[V, H, W]` in the chunk's view order.
 pub struct ChunkMaps {
     pub depth: Vec<f32>,
     pub confidence: Vec<f32>,
+    /// The network's own point map `[V, H, W, 3]` (network mode only).
+    pub points_head: Option<Vec<f32>>,
     /// Seconds per engine stage, in order of first appearance.
     pub stages: Vec<(String, f64)>,
     /// The engine's own account of the chunk (grids, ranges, peak memory), for the report.
     pub details: serde_json::Value,
 }
 
-/// Chooses the mode: the network with weights (not in this build yet), else classical
-/// with `ClassicalSettings::default()`.
+/// Chooses the mode: the network with weights, else classical with
+/// `ClassicalSettings::default()`.
 pub fn choose(gpu: &Gpu, weights: Option<&Path>) -> Result<Engine, ToolError> {
     if let Some(path) = weights {
-        return Err(ToolError::Invalid(format!(
-            "--weights {}: the network mode is not available in this build yet; \
-             run without --weights for the weight-free classical mode",
-            path.display()
-        )));
+        let model = s2smvs_network::Model::open(path)
+            .map_err(|e| ToolError::Invalid(format!("--weights {}: {e}", path.display())))?;
+        let config = serde_json::from_str(&model.config.to_json()).unwrap_or_default();
+        let network = NetworkGpu::new(gpu, &model).map_err(|source| ToolError::Engine {
+            context: format!("uploading {}", path.display()),
+            source,
+        })?;
+        return Ok(Engine::Network { network, config });
     }
     let kernels = Classical::new(gpu)
         .map_err(|source| ToolError::Engine { context: "compiling the classical kernels".into(), source })?;
@@ -42,6 +50,7 @@ impl Engine {
     pub fn name(&self) -> &'static str {
         match self {
             Engine::Classical { .. } => "classical",
+            Engine::Network { .. } => "network",
         }
     }
 
@@ -49,12 +58,14 @@ impl Engine {
     pub fn ranges_from_sparse_points(&self) -> bool {
         match self {
             Engine::Classical { .. } => true,
+            Engine::Network { .. } => false,
         }
     }
 
     pub fn settings(&self) -> serde_json::Value {
         match self {
             Engine::Classical { settings, .. } => serde_json::to_value(settings).unwrap_or_default(),
+            Engine::Network { config, .. } => config.clone(),
         }
     }
 
@@ -71,8 +82,20 @@ impl Engine {
                 Ok(ChunkMaps {
                     depth: host.depth,
                     confidence: host.confidence,
+                    points_head: None,
                     stages: maps.report.stages.clone(),
                     details: serde_json::to_value(&maps.report).unwrap_or_default(),
+                })
+            }
+            Engine::Network { network, .. } => {
+                let maps = network.forward(gpu, views.images, views.cameras, &range, true)?;
+                let host = maps.read(gpu)?;
+                Ok(ChunkMaps {
+                    depth: host.depth,
+                    confidence: host.confidence,
+                    points_head: Some(host.points_head),
+                    stages: stage_totals(&maps.stages),
+                    details: serde_json::json!({ "depth_range": [range.min, range.max] }),
                 })
             }
         }

@@ -10,6 +10,22 @@ use s2smvs_geometry::Camera;
 use s2smvs_outputs::colmap_dense::{write_depth_map, write_normal_map};
 use s2smvs_outputs::{depth_to_turbo_png, normals_from_depth, npy, OutputDir};
 
+pub fn points_head_path(stem: &str) -> String {
+    format!("points_head/{stem}.npy")
+}
+
+/// The network's own point map of a view, `float32 [H, W, 3]`.
+pub fn write_points_head(
+    out: &OutputDir,
+    stem: &str,
+    width: u32,
+    height: u32,
+    points: &[f32],
+) -> Result<(), ToolError> {
+    npy::write_f32(&out.path(&points_head_path(stem))?, &[height as usize, width as usize, 3], points)?;
+    Ok(())
+}
+
 pub fn depth_path(stem: &str) -> String {
     format!("depth/{stem}.npy")
 }

@@ -7,7 +7,7 @@ use super::mode::{self, Engine};
 use super::outputs::{self, ViewMaps};
 use super::processing_size::ProcessingSize;
 use super::report::{Adapter, ChunkReport, InputSummary, Report, Timings, ViewReport};
-use super::resample::{resample, Size};
+use super::resample::{resample, resample_channels, Size};
 use super::ToolError;
 use crate::classical::Views;
 use crate::Gpu;
@@ -277,6 +277,10 @@ impl Context<'_> {
             let camera = &view.camera;
             let to = Size { width: camera.width, height: camera.height };
             let (native_depth, native_confidence) = resample(&depth, &confidence, from, to);
+            if let Some(points_head) = &maps.points_head {
+                let points = resample_channels(&points_head[3 * k * plane..3 * (k + 1) * plane], 3, from, to);
+                outputs::write_points_head(&self.out, &view.stem, camera.width, camera.height, &points)?;
+            }
             let colmap_name = self.colmap_names.as_ref().map(|n| n[v].as_str());
             let maps = ViewMaps { camera, depth: &native_depth, confidence: &native_confidence };
             outputs::write_view(&self.out, &view.stem, colmap_name, &maps)?;

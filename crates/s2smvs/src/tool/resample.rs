@@ -94,6 +94,28 @@ pub fn resample(depth: &[f32], confidence: &[f32], from: Size, to: Size) -> (Vec
     (out_depth, out_confidence)
 }
 
+/// Plain bilinear resampling of `[H, W, C]` maps (the network's point map), with the
+/// same pixel-centre taps as the depth.
+pub fn resample_channels(values: &[f32], channels: usize, from: Size, to: Size) -> Vec<f32> {
+    let (xs, ys) = (axis(from.width, to.width), axis(from.height, to.height));
+    let w = from.width as usize;
+    let mut out = vec![0.0f32; to.width as usize * to.height as usize * channels];
+    for (y, sy) in ys.iter().enumerate() {
+        for (x, sx) in xs.iter().enumerate() {
+            let o = (y * to.width as usize + x) * channels;
+            for &(ty, wy) in &sy.taps {
+                for &(tx, wx) in &sx.taps {
+                    let i = (ty * w + tx) * channels;
+                    for c in 0..channels {
+                        out[o + c] += (wx * wy) as f32 * values[i + c];
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
