@@ -13,7 +13,7 @@
 //               6 points [V,H,W,3] (rw), 7 points_head [V,H,W,3] (rw),
 //               8 confidence [V,H,W] (rw).                             Items: V·H·W.
 // - fma_peak:   8 sink [threads] vec4 (rw), written so the compiler keeps the chains.
-//               Items: any thread count (each does 8·4·FMA_STEPS vec4 fma).
+//               Items: any thread count (each does 8·8·FMA_STEPS vec4 fma).
 // Names are prefixed where a bare one would clash with matmul.wgsl, which is compiled
 // after this file.
 
@@ -122,11 +122,15 @@ fn outputs(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) 
     confidence[i] = 1.0 + exp(min(head[channel + 4u * plane], MAX_CONFIDENCE_LOG));
 }
 
-const FMA_STEPS: u32 = 1024u; // iterations of 4 dependent fma per chain
+const FMA_STEPS: u32 = 512u; // loop iterations of 8 dependent fma per chain
 
-// Eight independent vec4 fma chains in registers, unrolled four deep so that loop
-// overhead is small against 32 vec4 fma per iteration: 2·4·8·4·FMA_STEPS flops per
-// thread.
+// Eight dependent fma: long enough that the loop's own cost is small beside them.
+fn fma_chain(a: vec4<f32>, b: vec4<f32>, c: vec4<f32>) -> vec4<f32> {
+    let a4 = fma(fma(fma(fma(a, b, c), b, c), b, c), b, c);
+    return fma(fma(fma(fma(a4, b, c), b, c), b, c), b, c);
+}
+
+// Eight independent vec4 fma chains in registers: 2·4·8·8·FMA_STEPS flops per thread.
 @compute @workgroup_size(WORKGROUP)
 fn fma_peak(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
             @builtin(num_workgroups) groups: vec3<u32>) {
@@ -138,10 +142,8 @@ fn fma_peak(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id)
     var a0 = s; var a1 = s + 1.0; var a2 = s + 2.0; var a3 = s + 3.0;
     var a4 = s + 4.0; var a5 = s + 5.0; var a6 = s + 6.0; var a7 = s + 7.0;
     for (var t = 0u; t < FMA_STEPS; t++) {
-        for (var u = 0u; u < 4u; u++) {
-            a0 = fma(a0, b, c); a1 = fma(a1, b, c); a2 = fma(a2, b, c); a3 = fma(a3, b, c);
-            a4 = fma(a4, b, c); a5 = fma(a5, b, c); a6 = fma(a6, b, c); a7 = fma(a7, b, c);
-        }
+        a0 = fma_chain(a0, b, c); a1 = fma_chain(a1, b, c); a2 = fma_chain(a2, b, c); a3 = fma_chain(a3, b, c);
+        a4 = fma_chain(a4, b, c); a5 = fma_chain(a5, b, c); a6 = fma_chain(a6, b, c); a7 = fma_chain(a7, b, c);
     }
     sink[i] = a0 + a1 + a2 + a3 + a4 + a5 + a6 + a7;
 }

@@ -11,10 +11,10 @@
 //
 // Two variants of the same product, picked per adapter by the host:
 // - matmul_registers (CPU rasterisers such as lavapipe): every load from a storage buffer
-//   there costs a scalar loop over the SIMD lanes, so each invocation computes a 16x16
-//   block of Y in registers (16 mat4 accumulators) and reuses every loaded vec4 sixteen
-//   times. No workgroup memory, no barriers. Dispatch: a workgroup of 64 threads per
-//   8x8 blocks (128x128 outputs), ceil(M/128)·ceil(N/128) workgroups, folded past 65535.
+//   there costs a scalar loop over the SIMD lanes, so each invocation computes a 32x16
+//   block of Y in registers (32 mat4 accumulators) and uses every loaded W value 32 times
+//   and every X value 16 times. No workgroup memory, no barriers. Dispatch: one thread
+//   per block, ceil(ceil(M/32)·ceil(N/16) / 64) workgroups of 64, folded past 65535.
 // - matmul_tiled (real GPUs): 64x64 output tiles per 16x16-thread workgroup, 4x4 outputs
 //   per thread, K staged through workgroup memory 16 at a time.
 //   Dispatch: (ceil(N/64), ceil(M/64), 1) workgroups.
@@ -86,6 +86,43 @@ fn quad_offsets(first: u32, rows: u32, k4: u32) -> vec4<u32> {
     return min(vec4(first) + vec4(0u, 1u, 2u, 3u), vec4(rows - 1u)) * k4;
 }
 
+// The 4 rows of X at offsets `o` (quad_offsets) and K-quad k, transposed: column k holds
+// their k-th values.
+fn x_quad(o: vec4<u32>, k: u32) -> mat4x4<f32> {
+    return transpose(mat4x4<f32>(x[o.x + k], x[o.y + k], x[o.z + k], x[o.w + k]));
+}
+
+// 4 rows x 16 columns of Y (or of W's rows at one K-quad): four quads side by side.
+// Passed by value: llvmpipe keeps such values in registers, whereas arrays indexed in
+// loops would live in scratch memory.
+struct Strip {
+    q0: mat4x4<f32>,
+    q1: mat4x4<f32>,
+    q2: mat4x4<f32>,
+    q3: mat4x4<f32>,
+}
+
+// Offsets of 16 consecutive rows of W, four quads.
+struct StripOffsets {
+    o0: vec4<u32>,
+    o1: vec4<u32>,
+    o2: vec4<u32>,
+    o3: vec4<u32>,
+}
+
+fn w_quad(o: vec4<u32>, k: u32) -> mat4x4<f32> {
+    return mat4x4<f32>(weight[o.x + k], weight[o.y + k], weight[o.z + k], weight[o.w + k]);
+}
+
+// The 16 rows of W at `o`, K-quad k: column j of quad i is row 4i + j.
+fn w_strip(o: StripOffsets, k: u32) -> Strip {
+    return Strip(w_quad(o.o0, k), w_quad(o.o1, k), w_quad(o.o2, k), w_quad(o.o3, k));
+}
+
+fn strip_step(acc: Strip, xt: mat4x4<f32>, w: Strip) -> Strip {
+    return Strip(mac(acc.q0, xt, w.q0), mac(acc.q1, xt, w.q1), mac(acc.q2, xt, w.q2), mac(acc.q3, xt, w.q3));
+}
+
 fn store_quad(row: u32, col: u32, acc: mat4x4<f32>) {
     for (var j = 0u; j < 4u; j++) {
         for (var q = 0u; q < 4u; q++) {
@@ -94,61 +131,57 @@ fn store_quad(row: u32, col: u32, acc: mat4x4<f32>) {
     }
 }
 
-const BLOCK: u32 = 16u;
-const GROUP_SIDE: u32 = 8u; // blocks per side of a workgroup's 8x8 blocks
+fn store_strip(row: u32, col: u32, acc: Strip) {
+    store_quad(row, col, acc.q0);
+    store_quad(row, col + 4u, acc.q1);
+    store_quad(row, col + 8u, acc.q2);
+    store_quad(row, col + 12u, acc.q3);
+}
+
+const BLOCK_ROWS: u32 = 32u;
+const BLOCK_COLS: u32 = 16u;
 
 @compute @workgroup_size(WORKGROUP)
 fn matmul_registers(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
                     @builtin(num_workgroups) groups: vec3<u32>) {
-    // Each workgroup covers 8x8 blocks: a SIMD group of 8 lanes takes 8 blocks side by
-    // side in a row, and the next group the row below with the same 128 columns of W,
-    // still in cache. Threads past the last block compute a clamped copy of it and store
+    let i = thread_index(wid, lid, groups);
+    // Neighbouring lanes take neighbouring blocks of one block row: they read the same
+    // rows of X. Threads past the last block compute a clamped copy of it and store
     // nothing.
-    let group = wid.x + wid.y * groups.x;
-    let groups_n = (params.cols + GROUP_SIDE * BLOCK - 1u) / (GROUP_SIDE * BLOCK);
-    let row0 = ((group / groups_n) * GROUP_SIDE + lid.x / GROUP_SIDE) * BLOCK;
-    let col0 = ((group % groups_n) * GROUP_SIDE + lid.x % GROUP_SIDE) * BLOCK;
-    let k4 = params.inner / 4u;
+    let blocks_n = (params.cols + BLOCK_COLS - 1u) / BLOCK_COLS;
+    let row = (i / blocks_n) * BLOCK_ROWS;
+    let col = (i % blocks_n) * BLOCK_COLS;
     let m = params.rows;
     let n = params.cols;
-    // Accumulators as named variables: llvmpipe keeps them in registers only while every
-    // access has a constant index, which loops over an array do not guarantee.
-    var a00 = mat4x4<f32>(); var a01 = mat4x4<f32>(); var a02 = mat4x4<f32>(); var a03 = mat4x4<f32>();
-    var a10 = mat4x4<f32>(); var a11 = mat4x4<f32>(); var a12 = mat4x4<f32>(); var a13 = mat4x4<f32>();
-    var a20 = mat4x4<f32>(); var a21 = mat4x4<f32>(); var a22 = mat4x4<f32>(); var a23 = mat4x4<f32>();
-    var a30 = mat4x4<f32>(); var a31 = mat4x4<f32>(); var a32 = mat4x4<f32>(); var a33 = mat4x4<f32>();
-    let w0 = quad_offsets(col0, n, k4);
-    let w1 = quad_offsets(col0 + 4u, n, k4);
-    let w2 = quad_offsets(col0 + 8u, n, k4);
-    let w3 = quad_offsets(col0 + 12u, n, k4);
-    let x0 = quad_offsets(row0, m, k4);
-    let x1 = quad_offsets(row0 + 4u, m, k4);
-    let x2 = quad_offsets(row0 + 8u, m, k4);
-    let x3 = quad_offsets(row0 + 12u, m, k4);
+    let k4 = params.inner / 4u;
+    let w = StripOffsets(quad_offsets(col, n, k4), quad_offsets(col + 4u, n, k4),
+                         quad_offsets(col + 8u, n, k4), quad_offsets(col + 12u, n, k4));
+    let x0 = quad_offsets(row, m, k4); let x1 = quad_offsets(row + 4u, m, k4);
+    let x2 = quad_offsets(row + 8u, m, k4); let x3 = quad_offsets(row + 12u, m, k4);
+    let x4 = quad_offsets(row + 16u, m, k4); let x5 = quad_offsets(row + 20u, m, k4);
+    let x6 = quad_offsets(row + 24u, m, k4); let x7 = quad_offsets(row + 28u, m, k4);
+    var s0: Strip; var s1: Strip; var s2: Strip; var s3: Strip;
+    var s4: Strip; var s5: Strip; var s6: Strip; var s7: Strip;
     for (var k = 0u; k < k4; k++) {
-        // Column j of a W quad is row col+j of W at this K-quad; an X quad is transposed
-        // so that column k holds its 4 rows' k-th values.
-        let wq0 = mat4x4<f32>(weight[w0.x + k], weight[w0.y + k], weight[w0.z + k], weight[w0.w + k]);
-        let wq1 = mat4x4<f32>(weight[w1.x + k], weight[w1.y + k], weight[w1.z + k], weight[w1.w + k]);
-        let wq2 = mat4x4<f32>(weight[w2.x + k], weight[w2.y + k], weight[w2.z + k], weight[w2.w + k]);
-        let wq3 = mat4x4<f32>(weight[w3.x + k], weight[w3.y + k], weight[w3.z + k], weight[w3.w + k]);
-        let xq0 = transpose(mat4x4<f32>(x[x0.x + k], x[x0.y + k], x[x0.z + k], x[x0.w + k]));
-        a00 = mac(a00, xq0, wq0); a01 = mac(a01, xq0, wq1); a02 = mac(a02, xq0, wq2); a03 = mac(a03, xq0, wq3);
-        let xq1 = transpose(mat4x4<f32>(x[x1.x + k], x[x1.y + k], x[x1.z + k], x[x1.w + k]));
-        a10 = mac(a10, xq1, wq0); a11 = mac(a11, xq1, wq1); a12 = mac(a12, xq1, wq2); a13 = mac(a13, xq1, wq3);
-        let xq2 = transpose(mat4x4<f32>(x[x2.x + k], x[x2.y + k], x[x2.z + k], x[x2.w + k]));
-        a20 = mac(a20, xq2, wq0); a21 = mac(a21, xq2, wq1); a22 = mac(a22, xq2, wq2); a23 = mac(a23, xq2, wq3);
-        let xq3 = transpose(mat4x4<f32>(x[x3.x + k], x[x3.y + k], x[x3.z + k], x[x3.w + k]));
-        a30 = mac(a30, xq3, wq0); a31 = mac(a31, xq3, wq1); a32 = mac(a32, xq3, wq2); a33 = mac(a33, xq3, wq3);
+        // Each W value loaded serves 32 rows, each X value 16 columns.
+        let wk = w_strip(w, k);
+        s0 = strip_step(s0, x_quad(x0, k), wk);
+        s1 = strip_step(s1, x_quad(x1, k), wk);
+        s2 = strip_step(s2, x_quad(x2, k), wk);
+        s3 = strip_step(s3, x_quad(x3, k), wk);
+        s4 = strip_step(s4, x_quad(x4, k), wk);
+        s5 = strip_step(s5, x_quad(x5, k), wk);
+        s6 = strip_step(s6, x_quad(x6, k), wk);
+        s7 = strip_step(s7, x_quad(x7, k), wk);
     }
-    store_quad(row0, col0, a00); store_quad(row0, col0 + 4u, a01);
-    store_quad(row0, col0 + 8u, a02); store_quad(row0, col0 + 12u, a03);
-    store_quad(row0 + 4u, col0, a10); store_quad(row0 + 4u, col0 + 4u, a11);
-    store_quad(row0 + 4u, col0 + 8u, a12); store_quad(row0 + 4u, col0 + 12u, a13);
-    store_quad(row0 + 8u, col0, a20); store_quad(row0 + 8u, col0 + 4u, a21);
-    store_quad(row0 + 8u, col0 + 8u, a22); store_quad(row0 + 8u, col0 + 12u, a23);
-    store_quad(row0 + 12u, col0, a30); store_quad(row0 + 12u, col0 + 4u, a31);
-    store_quad(row0 + 12u, col0 + 8u, a32); store_quad(row0 + 12u, col0 + 12u, a33);
+    store_strip(row, col, s0);
+    store_strip(row + 4u, col, s1);
+    store_strip(row + 8u, col, s2);
+    store_strip(row + 12u, col, s3);
+    store_strip(row + 16u, col, s4);
+    store_strip(row + 20u, col, s5);
+    store_strip(row + 24u, col, s6);
+    store_strip(row + 28u, col, s7);
 }
 
 // ---- matmul_tiled ----------------------------------------------------------------------

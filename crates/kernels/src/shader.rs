@@ -46,8 +46,10 @@ impl Shader {
     /// The WGSL that is compiled for `file`: the common prelude, the families it depends
     /// on, then the family.
     pub fn source(file: &str) -> String {
-        let body = |file: &str| SOURCES.iter().find(|(name, _)| *name == file).map(|(_, s)| *s).unwrap_or_default();
-        let dependencies = DEPENDENCIES.iter().find(|(name, _)| *name == file).map(|(_, d)| *d).unwrap_or_default();
+        let body =
+            |file: &str| SOURCES.iter().find(|(name, _)| *name == file).map(|(_, s)| *s).unwrap_or_default();
+        let dependencies =
+            DEPENDENCIES.iter().find(|(name, _)| *name == file).map(|(_, d)| *d).unwrap_or_default();
         let mut source = format!("{COMMON}\n");
         for dependency in dependencies {
             source.push_str(body(dependency));

@@ -25,6 +25,7 @@ use s2smvs_geometry::{
 };
 use s2smvs_kernels::frustum_bounds::{FrustumBounds, FrustumParams};
 use s2smvs_kernels::global_cost_volume::{GpuFeatures, MultiViewCost, FEATURE_PAGES};
+use s2smvs_kernels::network::attention::{Attention as FusedAttention, AttentionShape};
 use s2smvs_kernels::network::convolution::{
     conv_output_size, Convolution, Fusion, ImageShape, OutputLayout, PackedWeights,
 };
@@ -117,11 +118,14 @@ pub struct Kernels {
     sampling: ViewVolumes,
     pub norm: Normalization,
     pub elementwise: Elementwise,
+    /// Fused attention specialised for the model's head size.
+    pub attention: FusedAttention,
 }
 
 impl Kernels {
-    pub fn new(gpu: &Gpu) -> Result<Kernels, GpuError> {
+    pub fn new(gpu: &Gpu, head_dim: u32) -> Result<Kernels, GpuError> {
         Ok(Kernels {
+            attention: FusedAttention::new(gpu, head_dim)?,
             conv: Convolution::new(gpu)?,
             pool: Pooling::new(gpu)?,
             resample: Resample::new(gpu)?,
@@ -502,7 +506,7 @@ impl Block {
 
     /// The whole block on `x` (left unchanged) as a new tensor: attention within
     /// `groups` equal sequences (the views for the frame block, 1 for the global block),
-    /// RoPE over the patch grid when given. The attention itself waits on its kernel.
+    /// RoPE over the patch grid when given.
     pub fn forward(
         &self,
         gpu: &Gpu,
@@ -518,11 +522,29 @@ impl Block {
         let dense = Strides::dense(1, n, 0);
         k.layout.strided_copy(gpu, pass, [1, 1, n], &x.tensor, dense, None, &out.tensor, dense);
         let h = self.norm1.forward(gpu, k, pass, &out)?;
-        let _qkv = self.attn.qkv_normed(gpu, k, pass, &h, rope)?;
-        let _ = groups;
-        // attention(qkv) [rows, C] → proj with Epilogue::Residual { gamma: ls1 } into `out`,
-        // then self.mlp_residual(out): waits on s2smvs_kernels::network::attention.
-        Err(missing_kernels("attention"))
+        let qkv = self.attn.qkv_normed(gpu, k, pass, &h, rope)?;
+        let attended = Tokens::zeros(gpu, "attention out", s.batch, s.tokens, s.channels)?;
+        let rows = s.batch * s.tokens;
+        let shape = AttentionShape { batches: groups, tokens: rows / groups, heads: self.attn.heads };
+        k.attention
+            .encode(gpu, pass, shape, &qkv.tensor, &attended.tensor)
+            .map_err(|e| shape_error("attention", e))?;
+        let proj = &self.attn.proj;
+        let shape = MatmulShape { rows, inner: proj.in_features, cols: proj.out_features };
+        k.matmul
+            .encode(
+                gpu,
+                pass,
+                shape,
+                &attended.tensor,
+                &proj.weight,
+                proj.bias.as_ref(),
+                Epilogue::Residual { gamma: Some(&self.ls1) },
+                &out.tensor,
+            )
+            .map_err(|e| shape_error("attention proj", e))?;
+        self.mlp_residual(gpu, k, pass, &out)?;
+        Ok(out)
     }
 }
 
@@ -662,13 +684,6 @@ impl Trunk {
         }
         Ok(steps)
     }
-}
-
-fn missing_kernels(what: &str) -> EngineError {
-    EngineError::Input(format!(
-        "network {what}: waiting on the attention kernel \
-         (s2smvs_kernels::network::attention is empty in this build)"
-    ))
 }
 
 /// torchvision BasicBlock: `ReLU(conv2(ReLU(conv1 x)) + x)`.
@@ -1021,7 +1036,7 @@ pub struct Inputs {
 impl NetworkGpu {
     /// Uploads (and packs) every weight of `model` once.
     pub fn new(gpu: &Gpu, model: &Model) -> Result<NetworkGpu, EngineError> {
-        let kernels = Kernels::new(gpu)?;
+        let kernels = Kernels::new(gpu, model.config.head_dim() as u32)?;
         let mut schedule = Schedule::new(gpu, false);
         let k = &kernels;
         let (encoder, matcher, ray_embed, ray_merge, cost_embed, cost_merge, trunk, head) =

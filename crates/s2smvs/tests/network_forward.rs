@@ -287,26 +287,18 @@ fn block_mlp_residual_matches_the_reference() {
     compare("global block mlp residual", &got, &want, 1e-4);
 }
 
-/// End to end once the attention kernel is there; until then the forward must stop
-/// with an error that names it.
+/// The whole forward on the GPU against the CPU reference: depth, both point maps and
+/// Σ, through 2 encoder blocks, 2 trunk steps of frame and global attention and the head.
 #[test]
-fn forward_matches_the_reference_or_names_the_missing_kernel() {
+fn forward_matches_the_reference() {
     let f = fixture();
-    match f.net.forward(&f.gpu, &f.images, &f.cameras, &f.range, true) {
-        Ok(maps) => {
-            let host = maps.read(&f.gpu).unwrap();
-            for (name, t) in stage_totals(&maps.stages) {
-                eprintln!("stage {name}: {t:.4} s");
-            }
-            compare("forward depth", &host.depth, &f.out.depth, 1e-4);
-            compare("forward points", &host.points, &f.out.points, 1e-4);
-            compare("forward points_head", &host.points_head, &f.out.points_head, 1e-4);
-            compare("forward confidence", &host.confidence, &f.out.confidence, 1e-4);
-        }
-        Err(e) => {
-            let e = e.to_string();
-            eprintln!("forward: {e}");
-            assert!(e.contains("attention kernel"), "{e}");
-        }
+    let maps = f.net.forward(&f.gpu, &f.images, &f.cameras, &f.range, true).unwrap();
+    let host = maps.read(&f.gpu).unwrap();
+    for (name, t) in stage_totals(&maps.stages) {
+        eprintln!("stage {name}: {t:.4} s");
     }
+    compare("forward depth", &host.depth, &f.out.depth, 1e-4);
+    compare("forward points", &host.points, &f.out.points, 1e-4);
+    compare("forward points_head", &host.points_head, &f.out.points_head, 1e-4);
+    compare("forward confidence", &host.confidence, &f.out.confidence, 1e-4);
 }

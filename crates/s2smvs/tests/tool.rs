@@ -639,3 +639,50 @@ fn monstree_depths_agree_with_the_sparse_points() {
     // as a miss, so it is the bound that holds either way.
     assert!(agree > 0.85 && coverage > 0.85, "within 5%: {agree}, coverage {coverage}");
 }
+
+/// `--weights` runs the network: random tiny weights (MODEL.md §6's test config) on the
+/// small scene at 56x84 give every output of the contract, `points_head/S.npy` included,
+/// at the images' own size; depth lies in the §1 range and Σ = 1 + exp(u) > 1 everywhere.
+#[test]
+fn weights_run_the_network_end_to_end() {
+    let dir = fresh_dir("network");
+    let weights = dir.join("tiny.safetensors");
+    let config = s2smvs_network::Config::tiny();
+    s2smvs_network::save_safetensors(&weights, &config, &s2smvs_network::init_weights(&config, 1)).unwrap();
+    let scene = small_scene();
+    let out = dir.join("out");
+    let (code, _, stderr) = binary(&[
+        "reconstruct",
+        "--colmap",
+        s(&scene.join("sparse")),
+        "--images",
+        s(&scene.join("images")),
+        "--out",
+        s(&out),
+        "--size",
+        "56x84",
+        "--weights",
+        s(&weights),
+    ]);
+    assert_eq!(code, Some(0), "{stderr:?}");
+    let input = read_scene(scene);
+    let cameras: Vec<_> = input.views.iter().map(|v| v.camera.resized(84, 56)).collect();
+    let range = s2smvs_geometry::DepthRange::from_baselines(&s2smvs_geometry::rebase_to_first_view(&cameras))
+        .unwrap();
+    for view in &input.views {
+        let (shape, depth) =
+            s2smvs_outputs::npy::read_f32(&out.join(format!("depth/{}.npy", view.stem))).unwrap();
+        assert_eq!(shape, [view.camera.height as usize, view.camera.width as usize]);
+        let slack = 1e-3;
+        assert!(depth
+            .iter()
+            .all(|d| *d as f64 >= range.min * (1.0 - slack) && *d as f64 <= range.max * (1.0 + slack)));
+        let (_, confidence) =
+            s2smvs_outputs::npy::read_f32(&out.join(format!("confidence/{}.npy", view.stem))).unwrap();
+        assert!(confidence.iter().all(|c| *c > 1.0));
+        let (shape, points) =
+            s2smvs_outputs::npy::read_f32(&out.join(format!("points_head/{}.npy", view.stem))).unwrap();
+        assert_eq!(shape, [view.camera.height as usize, view.camera.width as usize, 3]);
+        assert!(points.iter().all(|p| p.is_finite()));
+    }
+}

@@ -1,1 +1,253 @@
+//! Fused multi-head attention with online softmax (`shaders/attention.wgsl`).
+//!
+//! Layouts: `qkv [batches·tokens, 3, heads, head_dim]` (the qkv Linear output as is,
+//! rows q, k, v per token as in DINOv2; q and k already through
+//! [`Normalization::qk_norm_rope`](super::normalization::Normalization::qk_norm_rope)
+//! where the block has them), `out [batches·tokens, heads·head_dim]`. `batches`
+//! independent sequences of `tokens` tokens: frame attention is `batches = V` sequences
+//! of N tokens, global attention one sequence of V·N. Memory beyond the two tensors:
+//! none (the N x N scores are never stored).
+//!
+//! `head_dim` is a pipeline constant, one of 16, 32, 48, 64 (base 64, the test-sized
+//! model 32), so an [`Attention`] is built for one head size. Variants per adapter
+//! ([`AttentionVariant::for_profile`]).
 
+use super::matmul::{require_elements, ShapeError};
+use crate::shader::Variant;
+use crate::Shader;
+use bytemuck::{Pod, Zeroable};
+use s2smvs_runtime::{Gpu, GpuError, KernelProfile, Tensor};
+
+const FILE: &str = "attention.wgsl";
+// Mirrors of the WGSL constants that shape the dispatch.
+const QUERIES: u64 = 16;
+const TILE_THREADS: u64 = 64;
+
+/// The head sizes the kernel holds (as 1 to 4 mat4 of 16 values), with their pipeline
+/// constants.
+const HEAD_DIMS: [(u32, &[(&str, f64)]); 4] = [
+    (16, &[("HEAD_DIM", 16.0)]),
+    (32, &[("HEAD_DIM", 32.0)]),
+    (48, &[("HEAD_DIM", 48.0)]),
+    (64, &[("HEAD_DIM", 64.0)]),
+];
+
+/// Which implementation runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AttentionVariant {
+    /// 16 queries per invocation, keys and values loaded once per invocation and reused
+    /// by all 16 (CPU rasterisers: storage loads are scalar loops over SIMD lanes).
+    Registers,
+    /// 64 queries per workgroup, one per thread, keys and values staged through
+    /// workgroup memory 32 at a time.
+    Tiled,
+}
+
+impl AttentionVariant {
+    pub fn for_profile(profile: KernelProfile) -> Self {
+        match profile {
+            KernelProfile::Cpu => AttentionVariant::Registers,
+            KernelProfile::Gpu => AttentionVariant::Tiled,
+        }
+    }
+
+    fn entry(self) -> &'static str {
+        match self {
+            AttentionVariant::Registers => "attention_registers",
+            AttentionVariant::Tiled => "attention_tiled",
+        }
+    }
+}
+
+/// `batches` sequences of `tokens` tokens, `heads` heads of the kernel's head_dim.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct AttentionShape {
+    pub batches: u32,
+    pub tokens: u32,
+    pub heads: u32,
+}
+
+impl AttentionShape {
+    /// 4·N²·head_dim per head and sequence (q·kᵀ and p·v, multiply-adds twice).
+    pub fn flops(&self, head_dim: u32) -> f64 {
+        4.0 * (self.tokens as f64).powi(2) * head_dim as f64 * self.heads as f64 * self.batches as f64
+    }
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+struct AttentionParams {
+    batches: u32,
+    tokens: u32,
+    heads: u32,
+    scale: f32,
+}
+
+pub struct Attention {
+    shader: Shader,
+    variant: AttentionVariant,
+    head_dim: u32,
+}
+
+impl Attention {
+    /// The variant that suits the adapter, for heads of `head_dim`.
+    pub fn new(gpu: &Gpu, head_dim: u32) -> Result<Self, GpuError> {
+        Self::with_variant(gpu, head_dim, AttentionVariant::for_profile(gpu.profile()))
+    }
+
+    /// A given variant (both run everywhere; tests force each). Panics on a head_dim
+    /// the kernel does not hold: the model's config fixes it, so that is a program error.
+    pub fn with_variant(gpu: &Gpu, head_dim: u32, variant: AttentionVariant) -> Result<Self, GpuError> {
+        let constants = HEAD_DIMS
+            .iter()
+            .find(|(d, _)| *d == head_dim)
+            .unwrap_or_else(|| panic!("attention: head_dim {head_dim} is not one of 16, 32, 48, 64"))
+            .1;
+        let entry = variant.entry();
+        let shader = Shader::with_variants(gpu, FILE, &[Variant { label: entry, entry, constants }])?;
+        Ok(Attention { shader, variant, head_dim })
+    }
+
+    pub fn variant(&self) -> AttentionVariant {
+        self.variant
+    }
+
+    pub fn head_dim(&self) -> u32 {
+        self.head_dim
+    }
+
+    /// `out = softmax(q·kᵀ·head_dim^−0.5)·v` per head within each sequence.
+    pub fn encode(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        shape: AttentionShape,
+        qkv: &Tensor,
+        out: &Tensor,
+    ) -> Result<(), ShapeError> {
+        let AttentionShape { batches, tokens, heads } = shape;
+        let rows = batches as u64 * tokens as u64;
+        let width = heads as u64 * self.head_dim as u64;
+        require_elements("attention", qkv, 3 * rows * width, "qkv [B·N, 3, heads, head_dim]")?;
+        require_elements("attention", out, rows * width, "out [B·N, heads·head_dim]")?;
+        if rows == 0 || heads == 0 {
+            return Ok(());
+        }
+        let groups = [(tokens as u64).div_ceil(TILE_THREADS), heads as u64, batches as u64];
+        let limit = gpu.report.max_workgroups_per_dimension as u64;
+        if self.variant == AttentionVariant::Tiled && groups.iter().any(|g| *g > limit) {
+            return Err(ShapeError {
+                kernel: "attention",
+                message: format!("workgroups {groups:?} exceed {limit} per dimension"),
+            });
+        }
+        let p = AttentionParams { batches, tokens, heads, scale: (self.head_dim as f32).powf(-0.5) };
+        let params = gpu.uniform("attention", &p);
+        let bindings = [(0, params.as_entire_binding()), (1, qkv.binding()), (2, out.binding())];
+        let entry = self.variant.entry();
+        match self.variant {
+            AttentionVariant::Registers => {
+                let threads = batches as u64 * heads as u64 * (tokens as u64).div_ceil(QUERIES);
+                self.shader.dispatch(gpu, pass, entry, &bindings, threads);
+            }
+            AttentionVariant::Tiled => {
+                let groups = groups.map(|g| g as u32);
+                self.shader.dispatch_workgroups(gpu, pass, entry, &bindings, groups);
+            }
+        }
+        Ok(())
+    }
+
+    /// GFLOP/s of `shape` (zero inputs: the arithmetic does not depend on the values),
+    /// averaged over `repeats` runs after a warm-up on its first 64 tokens.
+    pub fn benchmark(&self, gpu: &Gpu, shape: AttentionShape, repeats: u32) -> Result<f64, GpuError> {
+        let rows = shape.batches as u64 * shape.tokens as u64;
+        let width = shape.heads as u64 * self.head_dim as u64;
+        let qkv = gpu.zeros("bench qkv", 3 * rows * width * 4)?;
+        let out = gpu.zeros("bench attention out", rows * width * 4)?;
+        let small = AttentionShape { batches: 1, tokens: shape.tokens.min(64), ..shape };
+        let seconds = super::matmul::seconds_per_run(
+            gpu,
+            repeats,
+            |pass| self.encode(gpu, pass, small, &qkv, &out).expect("benchmark shape fits"),
+            |pass| self.encode(gpu, pass, shape, &qkv, &out).expect("benchmark shape fits"),
+        )?;
+        Ok(shape.flops(self.head_dim) / seconds / 1e9)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::network::matmul::tests::values;
+    use crate::test_scenes::{self, assert_close, run};
+    use s2smvs_network::Tensor as HostTensor;
+    use s2smvs_reference::network::scaled_dot_product_attention;
+
+    /// The reference on the same qkv: split into q, k, v `[batches, tokens, heads·hd]`.
+    fn reference(qkv: &[f32], shape: AttentionShape, head_dim: usize) -> Vec<f32> {
+        let (b, n, c) = (shape.batches as usize, shape.tokens as usize, shape.heads as usize * head_dim);
+        let part = |which: usize| {
+            let data = qkv.chunks(3 * c).flat_map(|row| row[which * c..(which + 1) * c].to_vec()).collect();
+            HostTensor::new([b, n, c], data)
+        };
+        scaled_dot_product_attention(&part(0), &part(1), &part(2), shape.heads as usize).data
+    }
+
+    fn check(kernel: &Attention, shape: AttentionShape, spread: f32) {
+        let gpu = test_scenes::gpu();
+        let hd = kernel.head_dim() as usize;
+        let rows = (shape.batches * shape.tokens) as usize;
+        let c = shape.heads as usize * hd;
+        // Scores of spread·|q||k|·hd^-0.5: spread 4 makes them reach ±20 and more, so the
+        // running max moves and rescales matter.
+        let qkv: Vec<f32> = values(rows * 3 * c, 31).iter().map(|v| spread * v).collect();
+        let input = gpu.upload("qkv", &qkv).unwrap();
+        let out = gpu.zeros("out", (rows * c * 4) as u64).unwrap();
+        run(gpu, |pass| kernel.encode(gpu, pass, shape, &input, &out).unwrap());
+        let expected = reference(&qkv, shape, hd);
+        // Outputs are convex mixes of values ≤ spread; f32 scores carry ~hd·ulp(|s|),
+        // which moves weights by that factor relatively (|s| ≤ spread²·√hd), and the sums
+        // over N keys add √N·ulp: 2e-5·spread² relative to the values' scale.
+        let tol = 2e-5 * spread * spread.max(1.0) * spread.max(1.0);
+        assert_close(
+            &format!("{:?} d={hd} {shape:?} spread {spread}", kernel.variant()),
+            &gpu.read::<f32>(&out).unwrap(),
+            &expected,
+            tol,
+            tol,
+        );
+    }
+
+    /// Frame attention shapes off every block edge: N = 97 (not a multiple of 16, 64, or
+    /// the 32-key tile; odd, so the last key pair has one key), 3 sequences, 2 heads of
+    /// 32 (the test-sized model) and of 64 (base).
+    #[test]
+    fn frame_attention_matches_the_reference_on_awkward_sizes() {
+        let gpu = test_scenes::gpu();
+        for variant in [AttentionVariant::Registers, AttentionVariant::Tiled] {
+            for head_dim in [32, 64] {
+                let kernel = Attention::with_variant(gpu, head_dim, variant).unwrap();
+                for spread in [1.0, 4.0] {
+                    check(&kernel, AttentionShape { batches: 3, tokens: 97, heads: 2 }, spread);
+                }
+                check(&kernel, AttentionShape { batches: 2, tokens: 1, heads: 3 }, 1.0);
+            }
+        }
+    }
+
+    /// Global attention: one sequence of 3 views' tokens (291 = 3·97, not a multiple of
+    /// any tile), and the other head sizes the kernel holds.
+    #[test]
+    fn global_attention_and_every_head_size_match_the_reference() {
+        let gpu = test_scenes::gpu();
+        for variant in [AttentionVariant::Registers, AttentionVariant::Tiled] {
+            let kernel = Attention::with_variant(gpu, 32, variant).unwrap();
+            check(&kernel, AttentionShape { batches: 1, tokens: 291, heads: 2 }, 2.0);
+            for head_dim in [16, 48] {
+                let kernel = Attention::with_variant(gpu, head_dim, variant).unwrap();
+                check(&kernel, AttentionShape { batches: 2, tokens: 45, heads: 3 }, 2.0);
+            }
+        }
+    }
+}

@@ -8,9 +8,9 @@ use s2smvs_geometry::DepthRange;
 use s2smvs_runtime::{Gpu, GpuError, Tensor};
 
 const FILE: &str = "elementwise.wgsl";
-/// Mirror of `FMA_STEPS`: each fma_peak thread does 8 chains x 4 unrolled x FMA_STEPS
-/// vec4 fma, 8 flops each.
-const FMA_FLOPS_PER_THREAD: f64 = 8.0 * 4.0 * 1024.0 * 8.0;
+/// Mirror of `FMA_STEPS`: each fma_peak thread does 8 chains x 8 fma x FMA_STEPS vec4
+/// fma, 8 flops each.
+const FMA_FLOPS_PER_THREAD: f64 = 8.0 * 8.0 * 512.0 * 8.0;
 
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
@@ -142,9 +142,10 @@ impl Elementwise {
     /// millions), averaged over `repeats` runs.
     pub fn fma_peak(&self, gpu: &Gpu, threads: u32, repeats: u32) -> Result<f64, GpuError> {
         let sink = gpu.zeros("fma sink", threads as u64 * 16)?;
-        let seconds = seconds_per_run(gpu, repeats, |pass| {
+        let run = |pass: &mut wgpu::ComputePass<'_>| {
             self.shader.dispatch(gpu, pass, "fma_peak", &[(8, sink.binding())], threads as u64);
-        })?;
+        };
+        let seconds = seconds_per_run(gpu, repeats, run, run)?;
         Ok(threads as f64 * FMA_FLOPS_PER_THREAD / seconds / 1e9)
     }
 }
@@ -216,11 +217,23 @@ mod tests {
         let head_tensor = gpu.upload("head", &head).unwrap();
         let camera_tensor = upload_cameras(gpu, &cameras).unwrap();
         let pixels = (views * plane) as u64;
-        let maps: Vec<Tensor> = [1, 3, 3, 1].iter().map(|c| gpu.zeros("map", c * pixels * 4).unwrap()).collect();
-        let output = OutputMaps { depth: &maps[0], points: &maps[1], points_head: &maps[2], confidence: &maps[3] };
+        let maps: Vec<Tensor> =
+            [1, 3, 3, 1].iter().map(|c| gpu.zeros("map", c * pixels * 4).unwrap()).collect();
+        let output =
+            OutputMaps { depth: &maps[0], points: &maps[1], points_head: &maps[2], confidence: &maps[3] };
         run(gpu, |pass| {
             kernel
-                .outputs(gpu, pass, views as u32, h as u32, w as u32, &range, &head_tensor, &camera_tensor, output)
+                .outputs(
+                    gpu,
+                    pass,
+                    views as u32,
+                    h as u32,
+                    w as u32,
+                    &range,
+                    &head_tensor,
+                    &camera_tensor,
+                    output,
+                )
                 .unwrap()
         });
         let expected = outputs(&HostTensor::new([views, 5, h, w], head), &cameras, &range);

@@ -5,9 +5,12 @@
 //! vec4); every network shape is. Leading batch dimensions fold into `M`.
 //!
 //! Two variants compute the same product, picked per adapter by [`MatmulVariant::for_profile`]:
-//! [`MatmulVariant::Registers`] on CPU rasterisers (lavapipe: 16x16 outputs per invocation,
+//! [`MatmulVariant::Registers`] on CPU rasterisers (lavapipe: 32x16 outputs per invocation,
 //! no workgroup memory) and [`MatmulVariant::Tiled`] on GPUs (64x64 workgroup tiles staged
 //! through workgroup memory).
+//!
+//! [`ShapeError`] and [`seconds_per_run`] serve the attention, normalization and
+//! elementwise bindings too.
 
 use crate::Shader;
 use bytemuck::{Pod, Zeroable};
@@ -15,8 +18,8 @@ use s2smvs_runtime::{Gpu, GpuError, KernelProfile, Tensor};
 
 const FILE: &str = "matmul.wgsl";
 // Mirrors of the WGSL constants that shape the dispatch.
-const BLOCK: u64 = 16;
-const GROUP_SIDE: u64 = 8;
+const BLOCK_ROWS: u64 = 32;
+const BLOCK_COLS: u64 = 16;
 const TILE: u64 = 64;
 
 const EPILOGUE_BIAS: u32 = 1;
@@ -61,17 +64,19 @@ pub(crate) fn require_elements(
     Ok(())
 }
 
-/// Mean wall seconds of one run of `encode`: one warm-up run (pipeline compilation on
-/// first use), then `repeats` runs recorded into one pass and waited for. For the
-/// benchmarks (figures printed, never asserted).
+/// Mean wall seconds of one run of `encode`: `warm_up` first (pipeline compilation on
+/// first use: a small instance of the same work suffices), then `repeats` runs of
+/// `encode` recorded into one pass and waited for. For the benchmarks (figures printed,
+/// never asserted).
 pub fn seconds_per_run(
     gpu: &Gpu,
     repeats: u32,
+    warm_up: impl FnOnce(&mut wgpu::ComputePass<'_>),
     mut encode: impl FnMut(&mut wgpu::ComputePass<'_>),
 ) -> Result<f64, GpuError> {
     let mut schedule = s2smvs_runtime::Schedule::new(gpu, true);
     schedule.stage("warm-up", |pass| {
-        encode(pass);
+        warm_up(pass);
         Ok(())
     })?;
     let start = std::time::Instant::now();
@@ -87,7 +92,7 @@ pub fn seconds_per_run(
 /// Which implementation of the product runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MatmulVariant {
-    /// One invocation per 16x16 block of `Y`, accumulated in registers from vec4 loads:
+    /// One invocation per 32x16 block of `Y`, accumulated in registers from vec4 loads:
     /// on CPU rasterisers every storage load is a scalar loop over the SIMD lanes, so
     /// reuse per loaded value is what counts, and workgroup memory would not save loads.
     Registers,
@@ -182,9 +187,11 @@ impl Matmul {
         let w = gpu.zeros("bench weight", n * k * 4)?;
         let b = gpu.zeros("bench bias", n * 4)?;
         let y = gpu.zeros("bench y", m * n * 4)?;
-        let seconds = seconds_per_run(gpu, repeats, |pass| {
-            self.encode(gpu, pass, shape, &x, &w, Some(&b), Epilogue::Store, &y).expect("benchmark shape fits");
-        })?;
+        let run = |pass: &mut wgpu::ComputePass<'_>| {
+            self.encode(gpu, pass, shape, &x, &w, Some(&b), Epilogue::Store, &y)
+                .expect("benchmark shape fits");
+        };
+        let seconds = seconds_per_run(gpu, repeats, run, run)?;
         Ok(shape.flops() / seconds / 1e9)
     }
 
@@ -232,6 +239,14 @@ impl Matmul {
         if m == 0 || n == 0 {
             return Ok(());
         }
+        let tiles = [n.div_ceil(TILE), m.div_ceil(TILE)];
+        let limit = gpu.report.max_workgroups_per_dimension as u64;
+        if self.variant == MatmulVariant::Tiled && tiles.iter().any(|t| *t > limit) {
+            return Err(ShapeError {
+                kernel: "matmul",
+                message: format!("tiles {tiles:?} exceed {limit} per dimension"),
+            });
+        }
         let params = gpu.uniform("matmul", &MatmulParams { rows, inner, cols, epilogue: flags });
         let bindings = [
             (0, params.as_entire_binding()),
@@ -244,12 +259,11 @@ impl Matmul {
         let entry = self.variant.entry();
         match self.variant {
             MatmulVariant::Registers => {
-                let side = GROUP_SIDE * BLOCK;
-                let threads = m.div_ceil(side) * n.div_ceil(side) * GROUP_SIDE * GROUP_SIDE;
-                self.shader.dispatch(gpu, pass, entry, &bindings, threads);
+                let blocks = m.div_ceil(BLOCK_ROWS) * n.div_ceil(BLOCK_COLS);
+                self.shader.dispatch(gpu, pass, entry, &bindings, blocks);
             }
             MatmulVariant::Tiled => {
-                let groups = [n.div_ceil(TILE) as u32, m.div_ceil(TILE) as u32, 1];
+                let groups = [tiles[0] as u32, tiles[1] as u32, 1];
                 self.shader.dispatch_workgroups(gpu, pass, entry, &bindings, groups);
             }
         }
@@ -329,13 +343,14 @@ pub(crate) mod tests {
         [MatmulVariant::Registers, MatmulVariant::Tiled].map(|v| Matmul::with_variant(gpu, v).unwrap())
     }
 
-    /// Sizes that cross every block, tile and workgroup edge of both variants (M = 77 and
-    /// N = 130 are neither multiples of 16 nor of 64, K = 68 is not a multiple of the
-    /// 16-deep K stage) plus a shape of a single output row and column.
+    /// Sizes that cross every block, tile and workgroup edge of both variants (M = 77 is
+    /// not a multiple of the 32 block rows or 64 tile rows, N = 130 not of 16 or 64, K = 68
+    /// not of the 16-deep K stage), a single output, and more blocks than one workgroup
+    /// of 64 threads covers.
     #[test]
     fn every_epilogue_matches_the_reference_on_awkward_sizes() {
         for kernel in kernels() {
-            for (m, k, n) in [(77, 68, 130), (1, 4, 1), (130, 36, 65)] {
+            for (m, k, n) in [(77, 68, 130), (1, 4, 1), (290, 36, 65)] {
                 let case = Case::new(m, k, n);
                 let product = case.product();
                 // f32 accumulation over K terms of |x·w| ≤ 1 against an f64 reference: the
@@ -350,7 +365,8 @@ pub(crate) mod tests {
                 let plain: Vec<f32> = case.residual.iter().zip(&product).map(|(r, v)| r + v).collect();
                 assert_close(&what("residual"), &run_case(&kernel, &case, "residual"), &plain, tol, tol);
                 let n = n as usize;
-                let scaled: Vec<f32> = (0..plain.len()).map(|i| case.residual[i] + case.gamma[i % n] * product[i]).collect();
+                let scaled: Vec<f32> =
+                    (0..plain.len()).map(|i| case.residual[i] + case.gamma[i % n] * product[i]).collect();
                 assert_close(&what("layer scale"), &run_case(&kernel, &case, "gamma"), &scaled, tol, tol);
             }
         }

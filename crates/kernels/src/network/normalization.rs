@@ -147,7 +147,9 @@ impl Normalization {
                     message: format!("q and k norms have different eps ({} and {})", q.eps, k.eps),
                 });
             }
-            for (t, what) in [(q.weight, "q weight"), (q.bias, "q bias"), (k.weight, "k weight"), (k.bias, "k bias")] {
+            for (t, what) in
+                [(q.weight, "q weight"), (q.bias, "q bias"), (k.weight, "k weight"), (k.bias, "k bias")]
+            {
                 require_elements("qk_norm_rope", t, head_dim as u64, what)?;
             }
             flags |= QK_NORM;
@@ -165,11 +167,15 @@ impl Normalization {
             if r.tokens_per_frame == 0 || r.grid_width == 0 || r.tokens_per_frame % r.grid_width != 0 {
                 return Err(ShapeError {
                     kernel: "qk_norm_rope",
-                    message: format!("{} tokens per frame are not rows of {} patches", r.tokens_per_frame, r.grid_width),
+                    message: format!(
+                        "{} tokens per frame are not rows of {} patches",
+                        r.tokens_per_frame, r.grid_width
+                    ),
                 });
             }
             flags |= QK_ROPE;
-            (tokens_per_frame, grid_width, offset, log2_base) = (r.tokens_per_frame, r.grid_width, r.offset, r.base.log2());
+            (tokens_per_frame, grid_width, offset, log2_base) =
+                (r.tokens_per_frame, r.grid_width, r.offset, r.base.log2());
         }
         if flags == 0 || tokens == 0 || heads == 0 {
             return Ok(());
@@ -212,13 +218,19 @@ mod tests {
     fn layer_norm_matches_the_reference_with_both_epsilons_and_a_large_mean() {
         let gpu = test_scenes::gpu();
         let kernel = Normalization::new(gpu).unwrap();
-        for (rows, dim, eps, offset) in [(77u32, 68u32, 1e-6f32, 0.0f32), (5, 1536, 1e-5, 0.0), (70, 64, 1e-6, 100.0)] {
+        for (rows, dim, eps, offset) in
+            [(77u32, 68u32, 1e-6f32, 0.0f32), (5, 1536, 1e-5, 0.0), (70, 64, 1e-6, 100.0)]
+        {
             let n = (rows * dim) as usize;
             // A mean of 100 over a spread of ±1 loses everything in E[x²] − E[x]² in f32.
             let x: Vec<f32> = values(n, 7).iter().map(|v| v + offset).collect();
             let weight: Vec<f32> = values(dim as usize, 8).iter().map(|v| 1.0 + 0.5 * v).collect();
             let bias = values(dim as usize, 9);
-            let (xt, wt, bt) = (gpu.upload("x", &x).unwrap(), gpu.upload("w", &weight).unwrap(), gpu.upload("b", &bias).unwrap());
+            let (xt, wt, bt) = (
+                gpu.upload("x", &x).unwrap(),
+                gpu.upload("w", &weight).unwrap(),
+                gpu.upload("b", &bias).unwrap(),
+            );
             let y = gpu.zeros("y", n as u64 * 4).unwrap();
             let affine = NormAffine { weight: &wt, bias: &bt, eps };
             run(gpu, |pass| kernel.layer_norm(gpu, pass, rows, dim, affine, &xt, &y).unwrap());
@@ -231,7 +243,13 @@ mod tests {
             // Normalised values are O(1) (|x − mean| / std ≤ √dim, typically ≤ 2); f32
             // statistics over dim terms, mean of 100 included, stay within ~dim·ulp(100)
             // of the centred values: 2e-5 relative to the spread.
-            assert_close(&format!("layer norm {rows}x{dim} +{offset}"), &gpu.read::<f32>(&y).unwrap(), &expected.data, 2e-5, 2e-5);
+            assert_close(
+                &format!("layer norm {rows}x{dim} +{offset}"),
+                &gpu.read::<f32>(&y).unwrap(),
+                &expected.data,
+                2e-5,
+                2e-5,
+            );
         }
     }
 
@@ -240,13 +258,18 @@ mod tests {
         let gpu = test_scenes::gpu();
         let kernel = Normalization::new(gpu).unwrap();
         // 3 frames of a 4 x 5 patch grid; head_dim 32 (tiny model) and 64 (base).
-        for (head_dim, with_norm, with_rope) in [(32u32, true, true), (64, true, true), (64, false, true), (32, true, false)] {
+        for (head_dim, with_norm, with_rope) in
+            [(32u32, true, true), (64, true, true), (64, false, true), (32, true, false)]
+        {
             let (frames, grid_h, grid_w, heads) = (3usize, 4usize, 5usize, 2usize);
             let hd = head_dim as usize;
             let tokens = frames * grid_h * grid_w;
             let qkv = values(tokens * 3 * heads * hd, 11);
-            let affine_values: Vec<Vec<f32>> = (0..4).map(|i| values(hd, 20 + i).iter().map(|v| if i % 2 == 0 { 1.0 + v } else { *v }).collect()).collect();
-            let affine: Vec<Tensor> = affine_values.iter().map(|v| gpu.upload("affine", v).unwrap()).collect();
+            let affine_values: Vec<Vec<f32>> = (0..4)
+                .map(|i| values(hd, 20 + i).iter().map(|v| if i % 2 == 0 { 1.0 + v } else { *v }).collect())
+                .collect();
+            let affine: Vec<Tensor> =
+                affine_values.iter().map(|v| gpu.upload("affine", v).unwrap()).collect();
             let buffer = gpu.upload("qkv", &qkv).unwrap();
             let eps = 1e-6;
             let norms = with_norm.then_some((
@@ -290,7 +313,13 @@ mod tests {
             // O(1) values; the f32 angle (position ≤ 5 times a frequency ≤ 1) is off by
             // ≤ 1 ulp of 5 and f32 sin/cos add a few ulp: 1e-5 absolute.
             let got = gpu.read::<f32>(&buffer).unwrap();
-            assert_close(&format!("qk norm/rope d={head_dim} norm={with_norm} rope={with_rope}"), &got, &expected, 1e-5, 1e-5);
+            assert_close(
+                &format!("qk norm/rope d={head_dim} norm={with_norm} rope={with_rope}"),
+                &got,
+                &expected,
+                1e-5,
+                1e-5,
+            );
         }
     }
 }
