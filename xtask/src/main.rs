@@ -1,6 +1,8 @@
 //! `cargo xtask <task>`: benchmarks (figures printed, never asserted) and tools.
 
 mod bench_classical;
+mod bench_kernels;
+mod bench_network;
 mod bench_spatial;
 
 use std::process::ExitCode;
@@ -12,6 +14,10 @@ tasks:
         global cost volume vs sequence-to-one volumes (default 8 views, 476x644, T = 128)
   bench-spatial [--views N] [--both-variants]
         the network's convolution and pooling kernels at base-config shapes (GFLOP/s)
+  bench-kernels [--views N] [--global-tokens N] [--repeats N] [--both-variants]
+        matmul and fused attention at ViT-B shapes next to the adapter's FMA peak (GFLOP/s)
+  bench-network [--config base|tiny] [--size HxW] [--views 2,4,8]
+        the network forward with random weights: time, GFLOP/s and peak memory per stage
   init-weights --config tiny|base --seed N --out FILE
         deterministic random S2S-MVS weights (safetensors, MODEL.md §6)
   check-ply FILE
@@ -22,6 +28,8 @@ fn main() -> ExitCode {
     let result = match args.first().map(String::as_str) {
         Some("bench") => bench_classical::run(&args[1..]),
         Some("bench-spatial") => bench_spatial::run(&args[1..]),
+        Some("bench-network") => bench_network::run(&args[1..]),
+        Some("bench-kernels") => bench_kernels::run(&args[1..]),
         Some("init-weights") => init_weights(&args[1..]),
         Some("check-ply") => check_ply(&args[1..]),
         Some("-h" | "--help") => {

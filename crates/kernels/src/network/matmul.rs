@@ -209,7 +209,7 @@ impl Matmul {
         y: &Tensor,
     ) -> Result<(), ShapeError> {
         let MatmulShape { rows, inner, cols } = shape;
-        if inner % 4 != 0 {
+        if !inner.is_multiple_of(4) {
             return Err(ShapeError {
                 kernel: "matmul",
                 message: format!("inner dimension K = {inner} is not a multiple of 4"),

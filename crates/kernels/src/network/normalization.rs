@@ -99,7 +99,7 @@ impl Normalization {
         x: &Tensor,
         y: &Tensor,
     ) -> Result<(), ShapeError> {
-        if dim % 4 != 0 || dim == 0 {
+        if dim == 0 || !dim.is_multiple_of(4) {
             return Err(ShapeError {
                 kernel: "layer_norm",
                 message: format!("dimension {dim} is not a positive multiple of 4"),
@@ -158,13 +158,16 @@ impl Normalization {
         }
         let (mut tokens_per_frame, mut grid_width, mut offset, mut log2_base) = (1, 1, 0.0, 0.0);
         if let Some(r) = rope {
-            if head_dim % 4 != 0 {
+            if !head_dim.is_multiple_of(4) {
                 return Err(ShapeError {
                     kernel: "qk_norm_rope",
                     message: format!("RoPE needs head_dim divisible by 4, not {head_dim}"),
                 });
             }
-            if r.tokens_per_frame == 0 || r.grid_width == 0 || r.tokens_per_frame % r.grid_width != 0 {
+            if r.grid_width == 0
+                || r.tokens_per_frame == 0
+                || !r.tokens_per_frame.is_multiple_of(r.grid_width)
+            {
                 return Err(ShapeError {
                     kernel: "qk_norm_rope",
                     message: format!(
