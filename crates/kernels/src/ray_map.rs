@@ -125,7 +125,13 @@ mod tests {
         let cameras = upload_cameras(gpu, &cams).unwrap();
         let rays = gpu.zeros("rays", 4 * 6 * p.pixels()).unwrap();
         run(gpu, |pass| kernel.rays(gpu, pass, &p, &cameras, &rays));
-        assert_close("folded ray map", &gpu.read::<f32>(&rays).unwrap(), &reference::ray_map(&cams, 1.0), 1e-5, 1e-5);
+        assert_close(
+            "folded ray map",
+            &gpu.read::<f32>(&rays).unwrap(),
+            &reference::ray_map(&cams, 1.0),
+            1e-5,
+            1e-5,
+        );
     }
 
     /// A kernel bound wrongly is a typed validation error naming the stage, not a panic.
@@ -140,7 +146,8 @@ mod tests {
         // The uniform bound where a storage buffer belongs.
         let result = schedule.stage("misbound", |pass| {
             let params = gpu.uniform("ray_map", &p);
-            let bindings = [(0, params.as_entire_binding()), (1, cameras.binding()), (2, params.as_entire_binding())];
+            let bindings =
+                [(0, params.as_entire_binding()), (1, cameras.binding()), (2, params.as_entire_binding())];
             kernel.shader.dispatch(gpu, pass, "ray_map", &bindings, 64);
             Ok(())
         });

@@ -7,8 +7,8 @@
 //! tensors the application can bind, and as host arrays on request.
 
 pub mod classical;
-pub mod network;
 mod error;
+pub mod network;
 pub mod tool;
 
 pub use error::EngineError;
