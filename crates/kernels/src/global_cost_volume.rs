@@ -48,6 +48,12 @@ impl GpuFeatures {
         }
     }
 
+    /// Parameters of a per-view entry: `views` (chunk) on a `cells` grid, T hypotheses.
+    fn per_view_params(&self, views: std::ops::Range<u32>, cells: (u32, u32), hypotheses: u32) -> CostParams {
+        let count = views.len() as u32 * hypotheses * cells.0 * cells.1;
+        CostParams { first_view: views.start, ..self.params([cells.0, cells.1, hypotheses, count]) }
+    }
+
     /// The pipeline label for this paging: the one-page variants skip the page switch.
     fn variant(&self, base: &'static str) -> &'static str {
         match (self.tensor.pages.len() > 1, base) {
@@ -107,11 +113,7 @@ impl MultiViewCost {
         let (lo, cell) = (grid.frustum.lo, grid.cell_size());
         p.box_lo = [lo.x as f32, lo.y as f32, lo.z as f32, 0.0];
         p.cell = [cell.x as f32, cell.y as f32, cell.z as f32, 0.0];
-        let params = gpu.uniform("global_cost_volume", &p);
-        let mut bindings =
-            vec![(0, params.as_entire_binding()), (1, cameras.binding()), (7, costs.binding())];
-        bindings.extend(features.page_bindings(None));
-        self.shader.dispatch(gpu, pass, features.variant("global"), &bindings, count as u64);
+        self.dispatch(gpu, pass, features.variant("global"), &p, features, None, cameras, costs, &[]);
     }
 
     /// Sequence-to-one volumes `[views.len(), T, h, w]`: each view of `views` as the
@@ -129,18 +131,9 @@ impl MultiViewCost {
         depths: &Tensor,
         costs: &Tensor,
     ) {
-        let count = views.len() as u32 * hypotheses * cells.0 * cells.1;
-        let mut p = features.params([cells.0, cells.1, hypotheses, count]);
-        p.first_view = views.start;
-        let params = gpu.uniform("sequence_to_one_cost_volume", &p);
-        let mut bindings = vec![
-            (0, params.as_entire_binding()),
-            (1, cameras.binding()),
-            (2, depths.binding()),
-            (7, costs.binding()),
-        ];
-        bindings.extend(features.page_bindings(None));
-        self.shader.dispatch(gpu, pass, features.variant("sequence-to-one"), &bindings, count as u64);
+        let p = features.per_view_params(views, cells, hypotheses);
+        let label = features.variant("sequence-to-one");
+        self.dispatch(gpu, pass, label, &p, features, None, cameras, costs, &[(2, depths.binding())]);
     }
 
     /// Sweep volumes `[views.len(), T, h, w]` around `prior` (cell depth `[all V, h, w]`,
@@ -162,20 +155,32 @@ impl MultiViewCost {
         prior: &Tensor,
         costs: &Tensor,
     ) {
-        let count = views.len() as u32 * hypotheses * cells.0 * cells.1;
-        let mut p = features.params([cells.0, cells.1, hypotheses, count]);
-        p.first_view = views.start;
-        p.sweep_step = step;
-        let params = gpu.uniform("refine_cost_volume", &p);
-        let mut bindings = vec![
-            (0, params.as_entire_binding()),
-            (1, cameras.binding()),
-            (7, costs.binding()),
-            (8, prior.binding()),
-        ];
-        bindings.extend(features.page_bindings(grey));
+        let p = CostParams { sweep_step: step, ..features.per_view_params(views, cells, hypotheses) };
         let label = if grey.is_some() { "refine exact" } else { features.variant("refine") };
-        self.shader.dispatch(gpu, pass, label, &bindings, count as u64);
+        self.dispatch(gpu, pass, label, &p, features, grey, cameras, costs, &[(8, prior.binding())]);
+    }
+
+    /// One dispatch of `label` over `p.grid[3]` outputs with the bindings every entry
+    /// has (params, cameras, costs, feature pages, grey images) and the entry's `extra`.
+    #[allow(clippy::too_many_arguments)]
+    fn dispatch(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        label: &str,
+        p: &CostParams,
+        features: &GpuFeatures,
+        grey: Option<&Tensor>,
+        cameras: &Tensor,
+        costs: &Tensor,
+        extra: &[(u32, wgpu::BindingResource<'_>)],
+    ) {
+        let params = gpu.uniform(label, p);
+        let mut bindings =
+            vec![(0, params.as_entire_binding()), (1, cameras.binding()), (7, costs.binding())];
+        bindings.extend(features.page_bindings(grey));
+        bindings.extend(extra.iter().cloned());
+        self.shader.dispatch(gpu, pass, label, &bindings, p.grid[3] as u64);
     }
 }
 
