@@ -1,6 +1,6 @@
 //! The classical mode end to end on scenes with known answers.
 
-use s2smvs::classical::{Classical, ClassicalSettings, Views, VolumeSource};
+use s2smvs::classical::{Classical, ClassicalSettings, Consistency, Views, VolumeSource};
 use s2smvs::Gpu;
 use s2smvs_geometry::DepthRange;
 use s2smvs_tests::{fronto_parallel_rig, render_plane};
@@ -111,4 +111,42 @@ fn tensors_beyond_the_binding_limit_are_refused_by_name() {
         Err(e) => panic!("unexpected error {e}"),
         Ok(_) => panic!("six views cannot fit four pages of one view each"),
     }
+}
+
+/// The optional stages run and stay on the plane: range refinement (a second global pass
+/// over the stage-1 depths' percentiles; measured 7x narrower than the §1 range here,
+/// its width set by stage-1 outliers) and the consistency filter (which only removes
+/// pixels, here a few at the borders, never moves them).
+#[test]
+fn optional_stages_keep_the_plane() {
+    let gpu = Gpu::new().unwrap();
+    let classical = Classical::new(&gpu).unwrap();
+    let cams = fronto_parallel_rig(4, 96, 72);
+    let images = render_plane(&cams, PLANE_DEPTH);
+    let views = Views { images: &images, cameras: &cams };
+    let range = DepthRange::from_baselines(&cams).unwrap();
+    let plain = ClassicalSettings::default();
+    let consistency = Consistency { min_views: 1, max_reprojection_px: 1.0, max_relative_depth: 0.01 };
+    let optional =
+        ClassicalSettings { range_refinement: true, consistency: Some(consistency), ..plain.clone() };
+    let run = |s: &ClassicalSettings| classical.reconstruct(&gpu, &views, range, s).unwrap();
+    let (base, extra) = (run(&plain), run(&optional));
+    assert_eq!(extra.report.ranges.len(), 2, "a second global pass ran");
+    let (lo, hi) = extra.report.ranges[1];
+    assert!(lo < PLANE_DEPTH && PLANE_DEPTH < hi && hi / lo < range.max / range.min / 4.0, "[{lo}, {hi}]");
+    let (base, extra) = (base.read(&gpu).unwrap().depth, extra.read(&gpu).unwrap().depth);
+    let valid = |d: &[f32]| d.iter().filter(|x| **x > 0.0).count();
+    assert!(
+        valid(&extra) < valid(&base) && valid(&extra) * 2 > base.len(),
+        "{} of {}",
+        valid(&extra),
+        base.len()
+    );
+    let kept_on_plane = share_near_plane(&extra, 0.01) * base.len() as f64 / valid(&extra) as f64;
+    println!(
+        "optional stages: {} of {} pixels kept, {kept_on_plane:.3} of them within 1%",
+        valid(&extra),
+        base.len()
+    );
+    assert!(kept_on_plane >= 0.9, "{kept_on_plane:.3} of the kept pixels within 1%");
 }

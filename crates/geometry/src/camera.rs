@@ -219,7 +219,7 @@ mod tests {
     fn validation_names_the_view_and_refuses_non_rotations() {
         let mut cam = look_at(DVec3::new(0.0, 0.0, -5.0), DVec3::ZERO, k(), 640, 480);
         assert!(cam.validate(0).is_ok());
-        cam.rotation = cam.rotation * 2.0;
+        cam.rotation *= 2.0;
         match cam.validate(3) {
             Err(GeometryError::BadCamera { view: 3, .. }) => {}
             other => panic!("expected BadCamera for view 3, got {other:?}"),

@@ -119,6 +119,7 @@ impl ClassicalDepth {
     }
 
     /// Full-size depth and confidence `[V, H, W]` from the cell maps.
+    #[allow(clippy::too_many_arguments)]
     pub fn upsample(
         &self,
         gpu: &Gpu,
@@ -240,7 +241,7 @@ mod tests {
             0.0,
             0.0,
         );
-        assert!(expected.depth.iter().any(|d| *d == 0.0) && expected.depth.iter().any(|d| *d > 0.0));
+        assert!(expected.depth.contains(&0.0) && expected.depth.iter().any(|d| *d > 0.0));
         let up = reference::upsample(&expected, views, (w, h), (full_w, full_h), None);
         assert_close("depth", &gpu.read::<f32>(&depth).unwrap(), &up.depth, 0.0, 2e-5);
         assert_close("confidence", &gpu.read::<f32>(&confidence).unwrap(), &up.confidence, 1e-6, 1e-5);

@@ -100,6 +100,8 @@ pub fn assert_close(what: &str, got: &[f32], expected: &[f32], abs: f32, rel: f3
     let mut worst = (0usize, 0.0f32);
     for (i, (g, e)) in got.iter().zip(expected).enumerate() {
         let excess = (g - e).abs() - (abs + rel * e.abs());
+        // Negated so that a NaN (which compares false) counts as the worst element.
+        #[allow(clippy::neg_cmp_op_on_partial_ord)]
         if !(excess <= worst.1) {
             worst = (i, excess);
         }

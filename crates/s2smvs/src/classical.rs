@@ -277,9 +277,9 @@ impl Classical {
     }
 
     /// Full-size depth, confidence and point maps of every view.
-    pub fn reconstruct<'g>(
+    pub fn reconstruct(
         &self,
-        gpu: &'g Gpu,
+        gpu: &Gpu,
         views: &Views<'_>,
         range: DepthRange,
         settings: &ClassicalSettings,

@@ -12,8 +12,15 @@ use s2smvs_geometry::DepthRange;
 use std::path::Path;
 
 pub enum Engine {
-    Classical { kernels: Classical, settings: ClassicalSettings },
-    Network { network: NetworkGpu, config: serde_json::Value },
+    Classical {
+        kernels: Classical,
+        settings: ClassicalSettings,
+    },
+    /// Boxed: the network's uploaded blocks dwarf the classical kernels.
+    Network {
+        network: Box<NetworkGpu>,
+        config: serde_json::Value,
+    },
 }
 
 /// One chunk's results at processing size, `[V, H, W]` in the chunk's view order.
@@ -39,7 +46,7 @@ pub fn choose(gpu: &Gpu, weights: Option<&Path>) -> Result<Engine, ToolError> {
             context: format!("uploading {}", path.display()),
             source,
         })?;
-        return Ok(Engine::Network { network, config });
+        return Ok(Engine::Network { network: Box::new(network), config });
     }
     let kernels = Classical::new(gpu)
         .map_err(|source| ToolError::Engine { context: "compiling the classical kernels".into(), source })?;
