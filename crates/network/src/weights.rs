@@ -165,10 +165,17 @@ impl Weights {
         // copied out (widened to f32) before it returns; a file truncated concurrently
         // by another process is the usual caveat of memory-mapped reading.
         let map = unsafe { memmap2::Mmap::map(&file) }.map_err(io)?;
+        Weights::from_bytes(&map, &source)
+    }
+
+    /// The validation of [`Weights::open`] on the bytes of a safetensors file; `source`
+    /// names it in errors.
+    pub fn from_bytes(bytes: &[u8], source: &str) -> Result<Weights, WeightsError> {
+        let fail = |kind: WeightsErrorKind| WeightsError { file: source.to_string(), kind };
         let format = |e: safetensors::SafeTensorError| fail(WeightsErrorKind::Format(e.to_string()));
-        let (_, metadata) = SafeTensors::read_metadata(&map).map_err(format)?;
+        let (_, metadata) = SafeTensors::read_metadata(bytes).map_err(format)?;
         let config = read_config(metadata.metadata().as_ref()).map_err(fail)?;
-        let st = SafeTensors::deserialize(&map).map_err(format)?;
+        let st = SafeTensors::deserialize(bytes).map_err(format)?;
         let views: Vec<(String, TensorView)> = st.tensors();
         let entries: Vec<_> = views.iter().map(|(n, v)| (n.clone(), v.dtype(), v.shape().to_vec())).collect();
         let used = plan(&config, &entries).map_err(fail)?;
@@ -179,7 +186,7 @@ impl Weights {
                 (canonical, Tensor::new(v.shape().to_vec(), decode(v.dtype(), v.data())))
             })
             .collect();
-        Ok(Weights { config, tensors, source })
+        Ok(Weights { config, tensors, source: source.to_string() })
     }
 
     /// The same validation for tensors already in memory (e.g. [`crate::init_weights`]).
