@@ -4,9 +4,15 @@
     python3 xtask/python/make_fixtures.py [OUT_DIR]   # default tests/fixtures
 
 Writes
-  tests/fixtures/network_tiny.safetensors          weights (F32, §6 names) + inputs + outputs
-  tests/fixtures/network_tiny_da2_bf16.safetensors same weights, BF16, DA2 `pretrained.`
-                                                    prefix, + output.depth of the bf16 model
+  tests/fixtures/network_tiny.safetensors             weights (F32, §6 names, torch-style
+                                                       file with num_batches_tracked)
+  tests/fixtures/network_tiny_io.safetensors          inputs (input.*) and PyTorch's
+                                                       intermediates and outputs (output.*)
+  tests/fixtures/network_tiny_da2_bf16.safetensors    same weights, BF16, DA2 `pretrained.`
+                                                       prefix (+ mask_token)
+  tests/fixtures/network_tiny_da2_bf16_io.safetensors output.depth of the bf16 model
+Weights and data live in separate files so that the weights files are exactly what a
+strict §6 loader must accept.
 Deterministic: torch.manual_seed, CPU, float64 geometry; rerunning reproduces the files
 (up to torch-version-dependent float32 kernel rounding in the network part).
 """
@@ -31,7 +37,9 @@ ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
 # Output directory: tests/fixtures, or the first command-line argument.
 FIXTURES = os.path.abspath(sys.argv[1]) if len(sys.argv) > 1 else os.path.join(ROOT, "tests", "fixtures")
 MAIN_FILE = os.path.join(FIXTURES, "network_tiny.safetensors")
+MAIN_IO_FILE = os.path.join(FIXTURES, "network_tiny_io.safetensors")
 BF16_FILE = os.path.join(FIXTURES, "network_tiny_da2_bf16.safetensors")
+BF16_IO_FILE = os.path.join(FIXTURES, "network_tiny_da2_bf16_io.safetensors")
 
 V, H, W = 3, 56, 84
 SEED = 20240607
@@ -361,7 +369,7 @@ def check_file_names(path, cfg, prefix, dtype):
         c = json.loads(meta["config"])
         assert list(c.keys()) == list(s2s.CONFIG_KEYS) and c == cfg, c
         keys = set(f.keys())
-        weights = {k for k in keys if not (k.startswith("input.") or k.startswith("output."))}
+        weights = keys
         missing = set(exp) - weights
         extra = weights - set(exp) - nbt
         assert not missing and not extra, (sorted(missing), sorted(extra))
@@ -372,7 +380,6 @@ def check_file_names(path, cfg, prefix, dtype):
             assert tt.dtype == dtype, (k, tt.dtype)
         for k in nbt:
             assert f.get_tensor(k).dtype == torch.int64
-        return sorted(k for k in keys if k not in weights)
 
 
 # ----------------------------------------------------------------------------------------
@@ -420,10 +427,11 @@ def main():
     # ---- main fixture ----
     tensors = {k: v.detach().float().contiguous() if v.is_floating_point() else v.contiguous()
                for k, v in model.state_dict().items()}
-    tensors["input.images"] = images.contiguous()
-    tensors["input.K"] = K32.contiguous()
-    tensors["input.R"] = R32.contiguous()
-    tensors["input.t"] = t32.contiguous()
+    io = {}
+    io["input.images"] = images.contiguous()
+    io["input.K"] = K32.contiguous()
+    io["input.R"] = R32.contiguous()
+    io["input.t"] = t32.contiguous()
     o = {
         "depth_range": out["depth_range"],
         "ray_map": out["ray_map"],
@@ -444,10 +452,11 @@ def main():
     for i, st in enumerate(out["trunk_steps"]):
         o[f"trunk_step{i + 1}"] = st
     for k, v in o.items():
-        tensors["output." + k] = v.detach().to(torch.float32).contiguous()
+        io["output." + k] = v.detach().to(torch.float32).contiguous()
     meta = {"format": "s2s-mvs", "format_version": "1", "config": json.dumps(cfg)}
     os.makedirs(FIXTURES, exist_ok=True)
     save_file(tensors, MAIN_FILE, metadata=meta)
+    save_file(io, MAIN_IO_FILE, metadata={"fixture": "inputs and PyTorch outputs for " + os.path.basename(MAIN_FILE)})
 
     # ---- DA2-prefixed BF16 fixture ----
     bf = {}
@@ -465,14 +474,14 @@ def main():
     model_bf.load_state_dict(widened)
     model_bf.eval()
     out_bf = s2s.run(model_bf, images, K32.double(), R32.double(), t32.double())
-    bf["output.depth"] = out_bf["depth"].to(torch.float32).contiguous()
     save_file(bf, BF16_FILE, metadata=meta)
+    save_file({"output.depth": out_bf["depth"].to(torch.float32).contiguous()}, BF16_IO_FILE,
+              metadata={"fixture": "PyTorch output for " + os.path.basename(BF16_FILE)})
 
     # ---- reload + §6 name checks ----
-    extra_main = check_file_names(MAIN_FILE, cfg, "encoder.", torch.float32)
-    extra_bf = check_file_names(BF16_FILE, cfg, "pretrained.", torch.bfloat16)
-    assert extra_bf == ["output.depth"], extra_bf
-    with safe_open(MAIN_FILE, framework="pt") as f:
+    check_file_names(MAIN_FILE, cfg, "encoder.", torch.float32)
+    check_file_names(BF16_FILE, cfg, "pretrained.", torch.bfloat16)
+    with safe_open(MAIN_IO_FILE, framework="pt") as f:
         assert torch.equal(f.get_tensor("output.depth"), o["depth"].float())
         assert torch.equal(f.get_tensor("input.images"), images)
 
@@ -502,7 +511,7 @@ def main():
         print(f"trunk_step{i + 1:<8d}", stats(st))
     dd = (out_bf["depth"] - out["depth"]).abs() / out["depth"]
     print(f"bf16 vs f32 depth: max rel diff {dd.max():.3e}")
-    for p in (MAIN_FILE, BF16_FILE):
+    for p in (MAIN_FILE, MAIN_IO_FILE, BF16_FILE, BF16_IO_FILE):
         print(p, os.path.getsize(p), "bytes")
 
 

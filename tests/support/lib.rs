@@ -1,5 +1,7 @@
 //! Scenes with known answers for the end-to-end tests.
 
+pub mod torch_fixture;
+
 use glam::{DMat3, DVec2, DVec3};
 use s2smvs_geometry::{rebase_to_first_view, Camera, Intrinsics};
 
