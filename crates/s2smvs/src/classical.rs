@@ -159,7 +159,7 @@ impl Views<'_> {
             return Err(EngineError::Input(format!("processing size {w}x{h} is below 8x8")));
         }
         let v = self.cameras.len() as u32;
-        let expected = 3 * (v * w * h) as usize;
+        let expected = 3 * v as usize * w as usize * h as usize;
         if self.images.len() != expected {
             return Err(EngineError::Input(format!(
                 "{} image values for {v} views of {w}x{h} (expected {expected})",
@@ -285,6 +285,8 @@ impl Classical {
         settings: &ClassicalSettings,
     ) -> Result<DepthMaps, EngineError> {
         gpu.reset_peak_memory();
+        let (v, w, h) = views.size()?;
+        Self::check_fits(gpu, v, w, h, settings)?;
         let mut run = self.prepare(gpu, views, settings.timed)?;
         let mut pass_range = range;
         let mut cells = self.first_stage(&mut run, &pass_range, settings, VolumeSource::Global)?;
@@ -316,6 +318,42 @@ impl Classical {
         run.report.stages = stage_list(&run.schedule.stages);
         run.report.peak_memory = gpu.memory().peak;
         Ok((cells, run.report))
+    }
+
+    /// Refuses a chunk of `views` views at `width x height` whose tensors cannot be bound
+    /// on this adapter, before anything is computed (the tool calls it before it even
+    /// loads the images): the point maps `[V, H, W, 3]` must fit one binding, and one
+    /// view's share of the tensors split by view (features, stage-1 volumes) must fit
+    /// one. Only the global cost volume, whose size depends on the frustum box, is left to
+    /// its allocation. Sizes are computed in u64, so no product can wrap.
+    pub fn check_fits(
+        gpu: &Gpu,
+        views: u32,
+        width: u32,
+        height: u32,
+        settings: &ClassicalSettings,
+    ) -> Result<(), EngineError> {
+        let pixels = views as u64 * width as u64 * height as u64;
+        let cells = (width / FEATURE_STRIDE) as u64 * (height / FEATURE_STRIDE) as u64;
+        let view_features = 64 * 4 * cells;
+        let limit = gpu.report.max_storage_binding.min(gpu.report.max_buffer_size);
+        let too_large = |name: &str, bytes: u64, limit: u64| {
+            Err(s2smvs_runtime::GpuError::TensorTooLarge { name: name.to_string(), bytes, limit }.into())
+        };
+        for (name, bytes) in [
+            ("points", 12 * pixels),
+            ("features (one view)", view_features),
+            ("per-view volumes (one view)", 4 * settings.hypotheses as u64 * cells),
+        ] {
+            if bytes > limit {
+                return too_large(name, bytes, limit);
+            }
+        }
+        let pages = (views as u64).div_ceil(limit / view_features.max(1));
+        if pages > FEATURE_PAGES as u64 {
+            return too_large("features", view_features * views as u64, limit * FEATURE_PAGES as u64);
+        }
+        Ok(())
     }
 
     /// Uploads cameras and images, computes the stride-4 features (in pages of views

@@ -305,13 +305,17 @@ fn reconstruct(given: &Given) -> Result<ReconstructArgs, ToolError> {
         }
     };
     let depth_range = match (
-        given.number("--depth-range", 0, "a number")?,
-        given.number("--depth-range", 1, "a number")?,
+        given.number::<f64>("--depth-range", 0, "a number")?,
+        given.number::<f64>("--depth-range", 1, "a number")?,
     ) {
-        (Some(min), Some(max)) => Some(
-            DepthRange::new(min, max)
-                .map_err(|e| ToolError::Usage(format!("--depth-range {min} {max}: {e}")))?,
-        ),
+        (Some(min), Some(max)) => {
+            let bad = |reason: String| ToolError::Usage(format!("--depth-range {min} {max}: {reason}"));
+            // Rust parses "inf" and "NaN" as numbers; say so rather than compare them.
+            if !(min.is_finite() && max.is_finite()) {
+                return Err(bad("both values must be finite numbers".into()));
+            }
+            Some(DepthRange::new(min, max).map_err(|e| bad(e.to_string()))?)
+        }
         _ => None,
     };
     let args = ReconstructArgs {

@@ -1,7 +1,8 @@
 //! `s2smvs eval`: MODEL.md §7 metrics of a reconstruction against a synthetic scene's
 //! ground truth.
 //!
-//! The scene folder is what `s2smvs_scene::write_scene` writes: `sparse/` (the COLMAP
+//! The prediction must be a complete run: its folder holds `report.json`, which a run
+//! writes last. The scene folder is what `s2smvs_scene::write_scene` writes: `sparse/` (the COLMAP
 //! model, whose cameras are the exact ones the images were rendered with), `images/`, and
 //! `gt/S.npy`, the true camera-frame depth at every pixel centre at the image's size (0
 //! where the ray hits nothing). The prediction is a reconstruction's `depth/S.npy`, at
@@ -10,6 +11,7 @@
 //! the scene's pixels.
 
 use super::outputs::depth_path;
+use super::report;
 use super::ToolError;
 use s2smvs_geometry::rebase_to_first_view;
 use s2smvs_input::read_colmap;
@@ -68,6 +70,17 @@ fn read_map(path: &Path, width: u32, height: u32) -> Result<Vec<f32>, ToolError>
 }
 
 pub fn run(args: &EvalArgs) -> Result<Evaluation, ToolError> {
+    // Without its completion marker a folder may hold a run stopped half way, whose maps
+    // would be scored beside an earlier run's.
+    let marker = args.pred.join(report::FILE);
+    if !marker.is_file() {
+        return Err(ToolError::Invalid(format!(
+            "--pred {}: no {} there, so it is not a complete reconstruction (a run that was \
+             stopped or failed leaves none); rerun `s2smvs reconstruct` with --overwrite",
+            args.pred.display(),
+            report::FILE
+        )));
+    }
     let scene = read_colmap(&args.gt.join("sparse"), &args.gt.join("images"))?;
     let cameras = rebase_to_first_view(&scene.cameras());
     let mut maps = Vec::with_capacity(scene.views.len());

@@ -76,6 +76,16 @@ impl Engine {
         }
     }
 
+    /// Refuses chunks of `views` views at `width x height` that cannot fit the adapter,
+    /// before any image is loaded. The network allocates its tensors through the same
+    /// size checks as it goes, so it is refused at its first tensor that does not fit.
+    pub fn check_fits(&self, gpu: &Gpu, views: u32, width: u32, height: u32) -> Result<(), EngineError> {
+        match self {
+            Engine::Classical { settings, .. } => Classical::check_fits(gpu, views, width, height, settings),
+            Engine::Network { .. } => Ok(()),
+        }
+    }
+
     pub fn reconstruct(
         &self,
         gpu: &Gpu,

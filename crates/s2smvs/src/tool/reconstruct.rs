@@ -2,12 +2,13 @@
 
 use super::chunks::{self, Chunk};
 use super::colmap_workspace;
-use super::depth_range::{self, SparseDepths};
+use super::depth_range::{self, ChosenRange, SparseDepths};
 use super::mode::{self, Engine};
 use super::outputs::{self, ViewMaps};
 use super::processing_size::ProcessingSize;
-use super::report::{Adapter, ChunkReport, InputSummary, Report, Timings, ViewReport};
+use super::report::{self, Adapter, ChunkReport, InputSummary, Report, Timings, ViewReport};
 use super::resample::{resample, resample_channels, Size};
+use super::scene_checks;
 use super::ToolError;
 use crate::classical::Views;
 use crate::Gpu;
@@ -113,19 +114,34 @@ struct ViewResult {
     report: ViewReport,
 }
 
+/// A chunk with everything decided before the first write: its cameras at processing
+/// size rebased on its anchor, and its depth range.
+struct PlannedChunk {
+    chunk: Chunk,
+    context: String,
+    rebased: Vec<Camera>,
+    range: ChosenRange,
+}
+
 /// Everything a chunk needs besides its own views.
 struct Context<'a> {
     gpu: &'a Gpu,
-    args: &'a ReconstructArgs,
     engine: &'a Engine,
     scene: &'a InputScene,
     size: ProcessingSize,
-    sparse: Option<SparseDepths>,
     colmap_names: Option<Vec<String>>,
     out: OutputDir,
 }
 
 /// Runs on the application's device.
+///
+/// Every input is validated before the output folder is created or touched: the mode
+/// and its weights, the cameras, every chunk's baseline, overlap and depth range
+/// (`scene_checks`), whether a chunk fits the adapter, and every image (decoded). A
+/// refused run leaves `--out` exactly as it was. The folder is then opened and the
+/// earlier run's `report.json`, the completion marker, removed before anything else is
+/// written, so that a run stopped half way leaves no report beside its new files; the
+/// report is written last.
 pub fn run_on(gpu: &Gpu, args: &ReconstructArgs) -> Result<Summary, ToolError> {
     let start = Instant::now();
     args.validate()?;
@@ -141,23 +157,20 @@ pub fn run_on(gpu: &Gpu, args: &ReconstructArgs) -> Result<Summary, ToolError> {
     }
     let first = &scene.views[0].camera;
     let size = args.size.unwrap_or_else(|| ProcessingSize::default_for(first.width, first.height));
-    let ctx = Context {
-        gpu,
-        args,
-        engine: &engine,
-        scene: &scene,
-        size,
-        sparse: engine.ranges_from_sparse_points().then(|| SparseDepths::new(&scene)),
-        colmap_names: args.colmap.then(|| colmap_workspace::names(&scene)),
-        out: OutputDir::create(&args.out, args.overwrite)?,
-    };
+    let sparse = engine.ranges_from_sparse_points().then(|| SparseDepths::new(&scene));
+    let plan = plan_chunks(&scene, args, size, sparse.as_ref())?;
+    let largest = plan.iter().map(|p| p.chunk.views.len()).max().unwrap_or(0);
+    engine.check_fits(gpu, largest as u32, size.width, size.height).map_err(|source| ToolError::Engine {
+        context: format!("--size {size} with chunks of {largest} views"),
+        source,
+    })?;
     let mut timings = Timings {
         setup_seconds,
         read_input_seconds: start.elapsed().as_secs_f64() - setup_seconds,
         ..Timings::default()
     };
 
-    // All images first: a bad one is reported before any chunk is reconstructed, and
+    // Every image now, before the folder is touched, so that a bad one refuses the run;
     // fusion needs every view's colours at the end anyway.
     let load = Instant::now();
     let images = scene
@@ -167,13 +180,22 @@ pub fn run_on(gpu: &Gpu, args: &ReconstructArgs) -> Result<Summary, ToolError> {
         .collect::<Result<Vec<RgbImage>, ToolError>>()?;
     timings.load_images_seconds = load.elapsed().as_secs_f64();
 
-    let plan = chunks::plan(&scene, args.views_per_chunk);
+    let out = OutputDir::create(&args.out, args.overwrite)?;
+    out.remove(report::FILE)?;
+    let ctx = Context {
+        gpu,
+        engine: &engine,
+        scene: &scene,
+        size,
+        colmap_names: args.colmap.then(|| colmap_workspace::names(&scene)),
+        out,
+    };
     let bar = progress_bar(args.progress, plan.len());
     let mut results: Vec<Option<ViewResult>> = (0..scene.views.len()).map(|_| None).collect();
     let mut chunk_reports = Vec::with_capacity(plan.len());
-    for (index, chunk) in plan.iter().enumerate() {
-        bar.set_message(scene.views[chunk.views[0]].name.clone());
-        let report = ctx.chunk(index, plan.len(), chunk, &images, &mut results)?;
+    for (index, planned) in plan.iter().enumerate() {
+        bar.set_message(scene.views[planned.chunk.views[0]].name.clone());
+        let report = ctx.chunk(index, planned, &images, &mut results)?;
         timings.add_chunk(&report);
         chunk_reports.push(report);
         bar.inc(1);
@@ -217,6 +239,32 @@ pub fn run_on(gpu: &Gpu, args: &ReconstructArgs) -> Result<Summary, ToolError> {
     Ok(Summary { out: args.out.clone(), report })
 }
 
+/// The chunks, each checked (`scene_checks`) and given its depth range.
+fn plan_chunks(
+    scene: &InputScene,
+    args: &ReconstructArgs,
+    size: ProcessingSize,
+    sparse: Option<&SparseDepths>,
+) -> Result<Vec<PlannedChunk>, ToolError> {
+    let chunks = chunks::plan(scene, args.views_per_chunk);
+    let count = chunks.len();
+    chunks
+        .into_iter()
+        .enumerate()
+        .map(|(index, chunk)| {
+            let anchor = &scene.views[chunk.views[0]].name;
+            let context = format!("chunk {}/{count} (anchor {anchor})", index + 1);
+            let cameras: Vec<Camera> =
+                chunk.views.iter().map(|&v| scene.views[v].camera.resized(size.width, size.height)).collect();
+            let rebased = rebase_to_first_view(&cameras);
+            let range = depth_range::choose(args.depth_range, sparse, &chunk.views, &rebased)
+                .map_err(|e| ToolError::Engine { context: context.clone(), source: e.into() })?;
+            scene_checks::check_chunk(scene, &context, &chunk, &rebased, &range.range())?;
+            Ok(PlannedChunk { chunk, context, rebased, range })
+        })
+        .collect()
+}
+
 /// Fusion's defaults (see `FusionParams`: a seed and two confirming views within 2 px
 /// and 1% depth), asking for fewer confirmations only when there are not enough views.
 fn fusion_params(views: usize) -> FusionParams {
@@ -247,22 +295,17 @@ impl Context<'_> {
     fn chunk(
         &self,
         index: usize,
-        count: usize,
-        chunk: &Chunk,
+        planned: &PlannedChunk,
         images: &[RgbImage],
         results: &mut [Option<ViewResult>],
     ) -> Result<ChunkReport, ToolError> {
+        let PlannedChunk { chunk, context, rebased, range } = planned;
         let name = |v: usize| self.scene.views[v].name.clone();
-        let context = format!("chunk {}/{count} (anchor {})", index + 1, name(chunk.views[0]));
         let engine_start = Instant::now();
         let pixels: Vec<f32> = chunk.views.iter().flat_map(|&v| images[v].data.iter().copied()).collect();
-        let cameras: Vec<Camera> = chunk.views.iter().map(|&v| self.processing_camera(v)).collect();
-        let rebased = rebase_to_first_view(&cameras);
-        let range = depth_range::choose(self.args.depth_range, self.sparse.as_ref(), &chunk.views, &rebased)
-            .map_err(|e| ToolError::Engine { context: context.clone(), source: e.into() })?;
         let maps = self
             .engine
-            .reconstruct(self.gpu, &Views { images: &pixels, cameras: &rebased }, range.range())
+            .reconstruct(self.gpu, &Views { images: &pixels, cameras: rebased }, range.range())
             .map_err(|source| ToolError::Engine { context: context.clone(), source })?;
         let engine_seconds = engine_start.elapsed().as_secs_f64();
 
@@ -300,7 +343,7 @@ impl Context<'_> {
         Ok(ChunkReport {
             views: chunk.views.iter().map(|&v| name(v)).collect(),
             outputs: chunk.outputs.iter().map(|&v| name(v)).collect(),
-            depth_range: range,
+            depth_range: *range,
             engine_seconds,
             write_seconds: write.elapsed().as_secs_f64(),
             stages: maps.stages,

@@ -1,5 +1,15 @@
 //! `report.json`: what was run on what, how long it took and what came out, so that a
 //! result can be reproduced and a slow or sparse one explained.
+//!
+//! It is also the completion marker of an output folder: written last, and removed
+//! before a run writes anything else into the folder, so a folder with it holds one
+//! complete run and a folder without it an incomplete one (`s2smvs eval` refuses it).
+//!
+//! Everything in it is a function of the inputs, the arguments and the adapter, except
+//! the wall-clock seconds: the `timings` object and every field named `*_seconds` or
+//! `stages` (per chunk, and inside each chunk's `engine`). Two runs on the same inputs
+//! and adapter write reports that are identical once those are dropped (tested in
+//! `tests/bad_runs.rs`); they stay in the report because a slow run is explained by them.
 
 use super::depth_range::ChosenRange;
 use super::processing_size::ProcessingSize;
@@ -7,6 +17,9 @@ use super::ToolError;
 use crate::Gpu;
 use s2smvs_outputs::{write_atomic, FusionCounts, FusionParams, OutputDir};
 use serde::Serialize;
+
+/// The report's name in the output folder.
+pub const FILE: &str = "report.json";
 
 #[derive(Debug, Clone, Serialize)]
 pub struct Report {
@@ -123,9 +136,8 @@ impl Timings {
 
 impl Report {
     pub fn write(&self, out: &OutputDir) -> Result<(), ToolError> {
-        let json =
-            serde_json::to_vec_pretty(self).map_err(|e| ToolError::Invalid(format!("report.json: {e}")))?;
-        write_atomic(&out.path("report.json")?, &json)?;
+        let json = serde_json::to_vec_pretty(self).map_err(|e| ToolError::Invalid(format!("{FILE}: {e}")))?;
+        write_atomic(&out.path(FILE)?, &json)?;
         Ok(())
     }
 }
