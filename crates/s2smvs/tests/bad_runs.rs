@@ -253,12 +253,18 @@ fn unreadable_weights_leave_the_earlier_run_untouched() {
 }
 
 /// A size whose point maps alone exceed any adapter's binding limit (3 views at
-/// 28000x28000: 28 GB) is refused before the images are even resized, naming the tensor.
+/// 28000x28000: 28 GB) is refused before the images are even resized, naming the tensor;
+/// in network mode, the images tensor (9 GB).
 #[test]
 fn a_size_beyond_the_adapters_limits_is_refused_naming_the_tensor() {
     let out = previous_run_copy(TABLE, "huge-size");
     let args = with(reconstruct_args(scene(TABLE), &out), &["--size", "28000x28000"]);
     assert_refused(&strs(&args), Some(&out), &["--size 28000x28000", "tensor `points`", "binds at most"]);
+    let weights = fresh_dir(TABLE, "huge-size-weights").join("tiny.safetensors");
+    let config = s2smvs_network::Config::tiny();
+    s2smvs_network::save_safetensors(&weights, &config, &s2smvs_network::init_weights(&config, 1)).unwrap();
+    let args = with(args, &["--weights", s(&weights)]);
+    assert_refused(&strs(&args), Some(&out), &["--size 28000x28000", "tensor `images`", "binds at most"]);
 }
 
 /// Polls `future` to completion: wgpu's native futures are ready at once, and the tests

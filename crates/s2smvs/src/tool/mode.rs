@@ -7,7 +7,7 @@
 use super::ToolError;
 use crate::classical::{Classical, ClassicalSettings, Views};
 use crate::network::{stage_totals, NetworkGpu};
-use crate::{EngineError, Gpu};
+use crate::{EngineError, Gpu, GpuError};
 use s2smvs_geometry::DepthRange;
 use std::path::Path;
 
@@ -77,12 +77,21 @@ impl Engine {
     }
 
     /// Refuses chunks of `views` views at `width x height` that cannot fit the adapter,
-    /// before any image is loaded. The network allocates its tensors through the same
-    /// size checks as it goes, so it is refused at its first tensor that does not fit.
+    /// before any image is loaded (resizing them to a size the engine then refuses could
+    /// take minutes and gigabytes). The network uploads a chunk's images `[V, 3, H, W]` as
+    /// one tensor (`NetworkGpu::forward`); its other tensors go through the same size
+    /// check as they are allocated, so a run is refused at the first that does not fit.
     pub fn check_fits(&self, gpu: &Gpu, views: u32, width: u32, height: u32) -> Result<(), EngineError> {
         match self {
             Engine::Classical { settings, .. } => Classical::check_fits(gpu, views, width, height, settings),
-            Engine::Network { .. } => Ok(()),
+            Engine::Network { .. } => {
+                let bytes = 12 * views as u64 * width as u64 * height as u64;
+                let limit = gpu.report.max_storage_binding.min(gpu.report.max_buffer_size);
+                if bytes > limit {
+                    return Err(GpuError::TensorTooLarge { name: "images".into(), bytes, limit }.into());
+                }
+                Ok(())
+            }
         }
     }
 
