@@ -136,7 +136,7 @@ struct Context<'a> {
 /// Runs on the application's device.
 ///
 /// Every input is validated before the output folder is created or touched: the mode
-/// and its weights, the cameras, every chunk's baseline, overlap and depth range
+/// and its weights, the cameras, every chunk's baseline, depth range and overlap
 /// (`scene_checks`), whether a chunk fits the adapter, and every image (decoded). A
 /// refused run leaves `--out` exactly as it was. The folder is then opened and the
 /// earlier run's `report.json`, the completion marker, removed before anything else is
@@ -155,6 +155,7 @@ pub fn run_on(gpu: &Gpu, args: &ReconstructArgs) -> Result<Summary, ToolError> {
             scene.views.len()
         )));
     }
+    scene_checks::check_cameras(&scene)?;
     let first = &scene.views[0].camera;
     let size = args.size.unwrap_or_else(|| ProcessingSize::default_for(first.width, first.height));
     let sparse = engine.ranges_from_sparse_points().then(|| SparseDepths::new(&scene));
@@ -257,9 +258,11 @@ fn plan_chunks(
             let cameras: Vec<Camera> =
                 chunk.views.iter().map(|&v| scene.views[v].camera.resized(size.width, size.height)).collect();
             let rebased = rebase_to_first_view(&cameras);
+            // Before the range: without sparse points the range needs the baseline too.
+            scene_checks::check_baseline(scene, &context, &chunk, &rebased)?;
             let range = depth_range::choose(args.depth_range, sparse, &chunk.views, &rebased)
                 .map_err(|e| ToolError::Engine { context: context.clone(), source: e.into() })?;
-            scene_checks::check_chunk(scene, &context, &chunk, &rebased, &range.range())?;
+            scene_checks::check_overlap(scene, &context, &chunk, &rebased, &range.range())?;
             Ok(PlannedChunk { chunk, context, rebased, range })
         })
         .collect()

@@ -1,6 +1,10 @@
-//! What every chunk of a scene must offer before anything is written. A refusal names the
-//! views at fault and why; the engine would otherwise return depth maps of noise.
+//! What the cameras and every chunk of a scene must offer before anything is written. A
+//! refusal names the views at fault and why; the engine would otherwise fail half way
+//! through the run or return depth maps of noise.
 //!
+//! - **Usable cameras**: finite intrinsics with positive focal lengths, a proper rotation
+//!   (`Camera::validate`). The readers refuse what they can see is wrong; the engine
+//!   validates again, but only once the run has begun writing, so the tool asks first.
 //! - **A baseline.** Cameras at one centre see the scene from one point: no depth can be
 //!   triangulated, however they are turned. A chunk whose camera centres are all within
 //!   `s2smvs_geometry`'s rounding threshold of its anchor's is refused.
@@ -25,28 +29,49 @@ use s2smvs_input::InputScene;
 const FRUSTUM_GRID: u32 = 17;
 const FRUSTUM_DEPTHS: usize = 32;
 
-/// Refuses `chunk` (`context` names it in messages) unless it passes both tests;
-/// `rebased` are its views' processing-size cameras rebased on its anchor and `range`
-/// its depth range.
-pub fn check_chunk(
+/// Refuses the first view whose camera cannot be used, naming it.
+pub fn check_cameras(scene: &InputScene) -> Result<(), ToolError> {
+    for (i, view) in scene.views.iter().enumerate() {
+        view.camera.validate(i).map_err(|e| ToolError::Invalid(format!("{}: {e}", view.name)))?;
+    }
+    Ok(())
+}
+
+/// The names of `chunk`'s members `ks`, comma-separated.
+fn names(scene: &InputScene, chunk: &Chunk, ks: impl Iterator<Item = usize>) -> String {
+    ks.map(|k| scene.views[chunk.views[k]].name.as_str()).collect::<Vec<_>>().join(", ")
+}
+
+/// Refuses `chunk` (`context` names it in messages) if its cameras, `rebased` on its
+/// anchor, are all at one centre.
+pub fn check_baseline(
     scene: &InputScene,
     context: &str,
     chunk: &Chunk,
     rebased: &[Camera],
-    range: &DepthRange,
 ) -> Result<(), ToolError> {
-    let name = |k: usize| scene.views[chunk.views[k]].name.as_str();
-    let names = |ks: &mut dyn Iterator<Item = usize>| ks.map(name).collect::<Vec<_>>().join(", ");
     if scene_scale(rebased).is_err() {
         let spread = rebased.iter().map(|c| c.centre().length()).fold(0.0, f64::max);
         return Err(ToolError::Invalid(format!(
             "{context}: the cameras of {} are all at the same centre (at most {spread:.1e} from {}'s): \
              with no baseline no depth can be triangulated, however they are turned; use views \
              taken from different places",
-            names(&mut (0..rebased.len())),
-            name(0)
+            names(scene, chunk, 0..rebased.len()),
+            scene.views[chunk.views[0]].name
         )));
     }
+    Ok(())
+}
+
+/// Refuses `chunk` if one of its views sees nothing another sees; `rebased` are its
+/// processing-size cameras rebased on its anchor and `range` its depth range.
+pub fn check_overlap(
+    scene: &InputScene,
+    context: &str,
+    chunk: &Chunk,
+    rebased: &[Camera],
+    range: &DepthRange,
+) -> Result<(), ToolError> {
     let shared = shared_points(scene, chunk);
     for k in 0..rebased.len() {
         let meets = |l: usize| {
@@ -60,8 +85,8 @@ pub fn check_chunk(
                  point is observed by both, and its viewing frustum between depths {:.4} and {:.4} \
                  meets none of theirs (is the camera turned away from them?); remove it from the \
                  input or add views that overlap it",
-                name(k),
-                names(&mut (0..rebased.len()).filter(|&l| l != k)),
+                scene.views[chunk.views[k]].name,
+                names(scene, chunk, (0..rebased.len()).filter(|&l| l != k)),
                 range.min,
                 range.max
             )));
@@ -142,13 +167,10 @@ mod tests {
         let scene = InputScene { views, points: vec![] };
         let all: Vec<usize> = (0..cameras.len()).collect();
         let chunk = Chunk { views: all.clone(), outputs: all };
-        check_chunk(
-            &scene,
-            "chunk 1/1",
-            &chunk,
-            &rebase_to_first_view(cameras),
-            &DepthRange::new(1.0, 10.0).unwrap(),
-        )
+        let rebased = rebase_to_first_view(cameras);
+        check_cameras(&scene)?;
+        check_baseline(&scene, "chunk 1/1", &chunk, &rebased)?;
+        check_overlap(&scene, "chunk 1/1", &chunk, &rebased, &DepthRange::new(1.0, 10.0).unwrap())
     }
 
     #[test]
@@ -159,6 +181,13 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("1.png sees nothing") && err.contains("(0.png, 2.png)"), "{err}");
+    }
+
+    #[test]
+    fn a_camera_that_is_not_a_rotation_is_named() {
+        let scaled = camera(0.5, DMat3::from_diagonal(DVec3::splat(2.0)));
+        let err = check(&[camera(0.0, DMat3::IDENTITY), scaled]).unwrap_err().to_string();
+        assert!(err.contains("1.png: camera of view 1") && err.contains("rotation"), "{err}");
     }
 
     #[test]
