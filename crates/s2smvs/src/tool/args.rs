@@ -93,7 +93,12 @@ const RECONSTRUCT: CommandSpec = CommandSpec {
             &["FILE"],
             "S2S-MVS weights (safetensors, MODEL.md §6): run the network instead of the classical mode",
         ),
-        flag("--overwrite", &[], "write into a non-empty --out, replacing files of the same names"),
+        flag(
+            "--overwrite",
+            &[],
+            "write into a non-empty --out, replacing files of the same names; its report.json is removed \
+             first, so an interrupted run never looks complete",
+        ),
         flag("--no-colmap", &[], "do not write the COLMAP dense workspace colmap/"),
     ],
 };
