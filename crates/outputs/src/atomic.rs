@@ -110,9 +110,11 @@ fn temp_name(name: &std::ffi::OsStr, pid: u32) -> std::ffi::OsString {
 /// The writer's pid if `name` is one of our temp file names (`NAME.tmp-PID`).
 fn temp_file_pid(name: &str) -> Option<u32> {
     let (target, pid) = name.rsplit_once(".tmp-")?;
-    (!target.is_empty() && !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()))
-        .then(|| pid.parse().ok())
-        .flatten()
+    // Digits only: `parse` alone would also take "+12".
+    if target.is_empty() || !pid.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    pid.parse().ok()
 }
 
 /// Whether process `pid` may still be running. Linux says through `/proc`; elsewhere
@@ -213,7 +215,8 @@ mod tests {
         // No process has pid u32::MAX (Linux caps pids at 2^22); ours is alive.
         let gone = out.path(&format!("depth/a.npy.tmp-{}", u32::MAX)).unwrap();
         let alive = out.path(&format!("b.npy.tmp-{}", std::process::id())).unwrap();
-        let users = ["notes.tmp-x", "c.tmp-", ".tmp-12", "report.json"].map(|n| out.path(n).unwrap());
+        let users =
+            ["notes.tmp-x", "c.tmp-", ".tmp-12", "d.tmp-+12", "report.json"].map(|n| out.path(n).unwrap());
         for file in users.iter().chain([&gone, &alive]) {
             fs::write(file, b"x").unwrap();
         }
