@@ -57,7 +57,11 @@ fn previous_run(table: &str) -> &'static Path {
             .arg(&out)
             .output()
             .unwrap();
-        assert!(status.status.success(), "the valid scene must reconstruct: {}", String::from_utf8_lossy(&status.stderr));
+        assert!(
+            status.status.success(),
+            "the valid scene must reconstruct: {}",
+            String::from_utf8_lossy(&status.stderr)
+        );
         assert!(out.join("report.json").is_file());
         out
     })
@@ -127,7 +131,10 @@ pub fn assert_refused(args: &[&str], out: Option<&Path>, culprits: &[&str]) -> R
     let ours: Vec<&str> = stderr.lines().filter(|l| l.starts_with("s2smvs")).collect();
     assert!(!ours.is_empty(), "{args:?}: no `s2smvs: error:` line; stderr:\n{stderr}");
     for culprit in culprits {
-        assert!(ours.iter().any(|l| l.contains(culprit)), "{args:?}: the message does not name `{culprit}`:\n{stderr}");
+        assert!(
+            ours.iter().any(|l| l.contains(culprit)),
+            "{args:?}: the message does not name `{culprit}`:\n{stderr}"
+        );
     }
     if let (Some(out), Some(before)) = (out, before) {
         let after = snapshot(out);
