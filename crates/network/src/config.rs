@@ -1,5 +1,6 @@
 //! The model configuration stored in the weights file's metadata (MODEL.md §6).
 
+use crate::json::{self, JsonError};
 use serde::Serialize;
 use serde_json::{Map, Value};
 
@@ -61,6 +62,18 @@ impl std::fmt::Display for ConfigError {
 
 impl std::error::Error for ConfigError {}
 
+/// The only patch side MODEL.md allows (see [`Config::validate`]).
+pub const PATCH: usize = 14;
+
+// Far above any real model (base: width 768, depth 12), these bound the tensor list a
+// config implies and keep its shape arithmetic (products of two values times small
+// constants) from overflowing, whatever a hostile file's config says.
+/// The largest width-like value (`dim`, `heads`, `mlp_ratio`, `pos_grid`, `hypotheses`,
+/// `head_features`, `head_channels` entries).
+pub const MAX_WIDTH: usize = 1 << 16;
+/// The largest `encoder_depth` and `steps`.
+pub const MAX_DEPTH: usize = 1024;
+
 fn err(key: &str, message: impl Into<String>) -> ConfigError {
     ConfigError { key: key.to_string(), message: message.into() }
 }
@@ -98,7 +111,7 @@ impl Config {
             heads: 12,
             encoder_depth: 12,
             mlp_ratio: 4,
-            patch: 14,
+            patch: PATCH,
             pos_grid: 37,
             hypotheses: 128,
             steps: 5,
@@ -115,7 +128,7 @@ impl Config {
             heads: 2,
             encoder_depth: 2,
             mlp_ratio: 4,
-            patch: 14,
+            patch: PATCH,
             pos_grid: 4,
             hypotheses: 16,
             steps: 2,
@@ -138,8 +151,12 @@ impl Config {
     /// Parses the `config` JSON string of the metadata: exactly the §6 keys, then
     /// [`Config::validate`].
     pub fn from_json(text: &str) -> Result<Config, ConfigError> {
-        let value: Value =
-            serde_json::from_str(text).map_err(|e| err("config", format!("not valid JSON: {e}")))?;
+        let value = json::parse(text).map_err(|e| match e {
+            JsonError::Syntax(m) => err("config", format!("not valid JSON: {m}")),
+            JsonError::Repeated { key, .. } => {
+                err(&key, "listed twice; readers would disagree on which one counts")
+            }
+        })?;
         let Some(object) = value.as_object() else {
             return Err(err("config", "expected a JSON object"));
         };
@@ -190,6 +207,37 @@ impl Config {
             if v == 0 {
                 return Err(err(key, "must be at least 1"));
             }
+        }
+        let bounded = [
+            ("dim", self.dim, MAX_WIDTH),
+            ("heads", self.heads, MAX_WIDTH),
+            ("encoder_depth", self.encoder_depth, MAX_DEPTH),
+            ("mlp_ratio", self.mlp_ratio, MAX_WIDTH),
+            ("pos_grid", self.pos_grid, MAX_WIDTH),
+            ("hypotheses", self.hypotheses, MAX_WIDTH),
+            ("steps", self.steps, MAX_DEPTH),
+            ("head_features", self.head_features, MAX_WIDTH),
+        ]
+        .into_iter()
+        .chain(self.head_channels.iter().map(|c| ("head_channels", *c, MAX_WIDTH)));
+        for (key, v, max) in bounded {
+            if v > max {
+                return Err(err(key, format!("{v} is above this loader's limit of {max}")));
+            }
+        }
+        // MODEL.md ambiguity: §6 lets the config carry `patch`, but §0 fixes processing
+        // sizes to multiples of 28 because the patch is 14 (and the features stride 4),
+        // and §3 sizes the network's cost grid 2H/14. Another patch would need sizes the
+        // tool never picks, so it is refused here rather than at the first forward.
+        if self.patch != PATCH {
+            return Err(err(
+                "patch",
+                format!(
+                    "must be {PATCH}, found {}: MODEL.md fixes processing sizes to multiples of \
+                     28 = 2·{PATCH}",
+                    self.patch
+                ),
+            ));
         }
         // MODEL.md ambiguity: §1 spaces hypotheses by j/(T−1), so T ≥ 2 is required; and
         // `mlp_ratio` is read as an integer (4 or 4.0) since the hidden width must be one.

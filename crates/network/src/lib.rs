@@ -4,12 +4,15 @@
 //! `network` module and in the GPU runtime), and deterministic random weights for tests.
 
 mod config;
+mod header;
 mod init;
+mod json;
 mod model;
 mod names;
 mod weights;
 
-pub use config::{Config, ConfigError, CONFIG_KEYS};
+pub use config::{Config, ConfigError, CONFIG_KEYS, MAX_DEPTH, MAX_WIDTH, PATCH};
+pub use header::MAX_HEADER_BYTES;
 pub use init::{init_weights, SplitMix64};
 pub use model::{
     Attention, BasicBlock, Block, Conv2d, ConvTranspose2d, DptHead, Encoder, FeatureFusionBlock, LayerNorm,

@@ -1,10 +1,11 @@
 //! Reading, validating and writing weights files (MODEL.md §6).
 
 use crate::config::{Config, ConfigError};
+use crate::header;
 use crate::names::{canonical_name, expected_tensors, is_ignored};
 use crate::{Tensor, FORMAT, FORMAT_VERSION};
 use safetensors::tensor::TensorView;
-use safetensors::{Dtype, SafeTensors};
+use safetensors::Dtype;
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
@@ -29,6 +30,9 @@ pub enum WeightsErrorKind {
     Dtype { name: String, dtype: String },
     /// A tensor whose shape is not the one the config implies.
     Shape { name: String, expected: Vec<usize>, found: Vec<usize> },
+    /// A tensor holding `count` values the network cannot compute with (`problem` says
+    /// which kind); `first` is the flat index of the first, holding `value`.
+    Values { name: String, problem: &'static str, count: usize, first: usize, value: f32 },
 }
 
 /// A refused weights file: `file` names it (`<memory>` for in-memory tensors).
@@ -59,6 +63,11 @@ impl std::fmt::Display for WeightsError {
             WeightsErrorKind::Shape { name, expected, found } => {
                 write!(f, "tensor `{name}` has shape {found:?}, expected {expected:?}")
             }
+            WeightsErrorKind::Values { name, problem, count, first, value } => write!(
+                f,
+                "tensor `{name}` holds {count} {problem} value{}; the first is {value} at flat index {first}",
+                if *count == 1 { "" } else { "s" }
+            ),
         }
     }
 }
@@ -143,6 +152,30 @@ fn plan(
     Ok(used)
 }
 
+/// Refuses values no forward pass survives: a NaN or infinity anywhere poisons every
+/// output it reaches, and a negative BatchNorm variance makes the folded scale
+/// `γ/√(var+eps)` NaN (MODEL.md §3).
+fn check_values(name: &str, tensor: &Tensor) -> Result<(), WeightsErrorKind> {
+    let refuse = |problem: &'static str, bad: &dyn Fn(f32) -> bool| {
+        let count = tensor.data.iter().filter(|v| bad(**v)).count();
+        match tensor.data.iter().position(|v| bad(*v)) {
+            Some(first) => Err(WeightsErrorKind::Values {
+                name: name.to_string(),
+                problem,
+                count,
+                first,
+                value: tensor.data[first],
+            }),
+            None => Ok(()),
+        }
+    };
+    refuse("non-finite (NaN or infinite)", &|v| !v.is_finite())?;
+    if name.ends_with(".running_var") {
+        refuse("negative (impossible for a BatchNorm running variance)", &|v| v < 0.0)?;
+    }
+    Ok(())
+}
+
 /// A validated set of network weights, all widened to f32, under their canonical
 /// (`encoder.`-prefixed) names.
 #[derive(Debug, Clone)]
@@ -159,33 +192,36 @@ impl Weights {
         let path = path.as_ref();
         let source = path.display().to_string();
         let fail = |kind: WeightsErrorKind| WeightsError { file: source.clone(), kind };
-        let io = |e: std::io::Error| fail(WeightsErrorKind::Io(e.to_string()));
-        let file = std::fs::File::open(path).map_err(io)?;
+        let io = |what: &str, e: std::io::Error| fail(WeightsErrorKind::Io(format!("cannot {what} it: {e}")));
+        let file = std::fs::File::open(path).map_err(|e| io("open", e))?;
+        // A directory opens on Unix, and mapping it fails with an obscure "no such device".
+        if !file.metadata().map_err(|e| io("inspect", e))?.is_file() {
+            return Err(fail(WeightsErrorKind::Io("not a regular file".into())));
+        }
         // SAFETY: the map is only read while this function runs, and every byte is
         // copied out (widened to f32) before it returns; a file truncated concurrently
         // by another process is the usual caveat of memory-mapped reading.
-        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(io)?;
+        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| io("map", e))?;
         Weights::from_bytes(&map, &source)
     }
 
     /// The validation of [`Weights::open`] on the bytes of a safetensors file; `source`
-    /// names it in errors.
+    /// names it in errors. Never panics, and allocates no more than the file's size
+    /// implies (the header's parse, then each used tensor widened to f32).
     pub fn from_bytes(bytes: &[u8], source: &str) -> Result<Weights, WeightsError> {
         let fail = |kind: WeightsErrorKind| WeightsError { file: source.to_string(), kind };
-        let format = |e: safetensors::SafeTensorError| fail(WeightsErrorKind::Format(e.to_string()));
-        let (_, metadata) = SafeTensors::read_metadata(bytes).map_err(format)?;
-        let config = read_config(metadata.metadata().as_ref()).map_err(fail)?;
-        let st = SafeTensors::deserialize(bytes).map_err(format)?;
-        let views: Vec<(String, TensorView)> = st.tensors();
-        let entries: Vec<_> = views.iter().map(|(n, v)| (n.clone(), v.dtype(), v.shape().to_vec())).collect();
+        let container = header::read(bytes).map_err(fail)?;
+        let config = read_config(container.metadata.as_ref()).map_err(fail)?;
+        let entries: Vec<_> =
+            container.tensors.iter().map(|e| (e.name.clone(), e.dtype, e.shape.clone())).collect();
         let used = plan(&config, &entries).map_err(fail)?;
-        let tensors = used
-            .into_iter()
-            .map(|(i, canonical)| {
-                let v = &views[i].1;
-                (canonical, Tensor::new(v.shape().to_vec(), decode(v.dtype(), v.data())))
-            })
-            .collect();
+        let mut tensors = BTreeMap::new();
+        for (i, canonical) in used {
+            let e = &container.tensors[i];
+            let tensor = Tensor::new(e.shape.clone(), decode(e.dtype, e.data));
+            check_values(&e.name, &tensor).map_err(fail)?;
+            tensors.insert(canonical, tensor);
+        }
         Ok(Weights { config, tensors, source: source.to_string() })
     }
 
@@ -197,8 +233,13 @@ impl Weights {
         let entries: Vec<_> = tensors.iter().map(|(n, t)| (n.clone(), Dtype::F32, t.shape.clone())).collect();
         let used = plan(&config, &entries).map_err(fail)?;
         let mut slots: Vec<Option<Tensor>> = tensors.into_iter().map(|(_, t)| Some(t)).collect();
-        let tensors = used.into_iter().map(|(i, c)| (c, slots[i].take().expect("each entry once"))).collect();
-        Ok(Weights { config, tensors, source })
+        let mut out = BTreeMap::new();
+        for (i, canonical) in used {
+            let tensor = slots[i].take().expect("plan lists each entry once");
+            check_values(&canonical, &tensor).map_err(fail)?;
+            out.insert(canonical, tensor);
+        }
+        Ok(Weights { config, tensors: out, source })
     }
 
     pub fn config(&self) -> &Config {
@@ -225,7 +266,7 @@ impl Weights {
     }
 }
 
-fn read_config(metadata: Option<&HashMap<String, String>>) -> Result<Config, WeightsErrorKind> {
+fn read_config(metadata: Option<&BTreeMap<String, String>>) -> Result<Config, WeightsErrorKind> {
     let missing = |key: &str| WeightsErrorKind::Metadata { key: key.into(), message: "missing".into() };
     let Some(m) = metadata else {
         return Err(WeightsErrorKind::Metadata {
