@@ -73,6 +73,10 @@ pub const PATCH: usize = 14;
 pub const MAX_WIDTH: usize = 1 << 16;
 /// The largest `encoder_depth` and `steps`.
 pub const MAX_DEPTH: usize = 1024;
+/// The longest `config` text parsed: eleven small integers need well under 1 KiB, and a
+/// hostile metadata string (up to the header's 100 MB) would otherwise be parsed into a
+/// JSON tree many times its size.
+pub const MAX_JSON_BYTES: usize = 64 * 1024;
 
 fn err(key: &str, message: impl Into<String>) -> ConfigError {
     ConfigError { key: key.to_string(), message: message.into() }
@@ -151,6 +155,12 @@ impl Config {
     /// Parses the `config` JSON string of the metadata: exactly the §6 keys, then
     /// [`Config::validate`].
     pub fn from_json(text: &str) -> Result<Config, ConfigError> {
+        if text.len() > MAX_JSON_BYTES {
+            return Err(err(
+                "config",
+                format!("{} bytes of JSON, above the {MAX_JSON_BYTES}-byte limit", text.len()),
+            ));
+        }
         let value = json::parse(text).map_err(|e| match e {
             JsonError::Syntax(m) => err("config", format!("not valid JSON: {m}")),
             JsonError::Repeated { key, .. } => {

@@ -1,7 +1,8 @@
 //! JSON parsing that refuses a key repeated within one object. serde_json, like most
-//! parsers, silently keeps the last of two equal keys, so `{"dim": 64, "dim": 768}` (or a
-//! tensor listed twice in a safetensors header) would mean one thing here and possibly
-//! the other to another reader; a weights file must mean one thing to every reader.
+//! parsers, silently keeps the last of two equal keys, so `{"dim": 64, "dim": 768}` would
+//! mean one thing here and possibly the other to another reader; a weights file must mean
+//! one thing to every reader. (The safetensors header has its own typed parse with the
+//! same rule, in `header.rs`.)
 
 use serde::de::{self, DeserializeSeed, MapAccess, SeqAccess, Visitor};
 use serde_json::{Map, Value};
@@ -12,9 +13,8 @@ use std::cell::RefCell;
 pub(crate) enum JsonError {
     /// Not JSON (serde_json's message, with line and column).
     Syntax(String),
-    /// `key` appears twice in one object; `parent` is the key whose value holds that
-    /// object (`None` for the outermost object).
-    Repeated { parent: Option<String>, key: String, line: usize, column: usize },
+    /// `key` appears twice in one object.
+    Repeated { key: String, line: usize, column: usize },
 }
 
 /// Parses `text` as one JSON value, refusing repeated keys at any depth. Nesting is
@@ -22,12 +22,12 @@ pub(crate) enum JsonError {
 pub(crate) fn parse(text: &str) -> Result<Value, JsonError> {
     let repeated = RefCell::new(None);
     let mut de = serde_json::Deserializer::from_str(text);
-    let parsed = Strict { parent: None, repeated: &repeated }.deserialize(&mut de).and_then(|v| {
+    let parsed = Strict { repeated: &repeated }.deserialize(&mut de).and_then(|v| {
         de.end()?;
         Ok(v)
     });
     parsed.map_err(|e| match repeated.into_inner() {
-        Some((parent, key)) => JsonError::Repeated { parent, key, line: e.line(), column: e.column() },
+        Some(key) => JsonError::Repeated { key, line: e.line(), column: e.column() },
         None => JsonError::Syntax(e.to_string()),
     })
 }
@@ -35,8 +35,7 @@ pub(crate) fn parse(text: &str) -> Result<Value, JsonError> {
 /// Builds a [`Value`] like serde_json's own, but stops at the first repeated key and
 /// records it in `repeated` (a serde error can only carry text).
 struct Strict<'a> {
-    parent: Option<String>,
-    repeated: &'a RefCell<Option<(Option<String>, String)>>,
+    repeated: &'a RefCell<Option<String>>,
 }
 
 impl<'de> DeserializeSeed<'de> for Strict<'_> {
@@ -75,9 +74,7 @@ impl<'de> Visitor<'de> for Strict<'_> {
     }
     fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Value, A::Error> {
         let mut out = Vec::new();
-        while let Some(v) =
-            seq.next_element_seed(Strict { parent: self.parent.clone(), repeated: self.repeated })?
-        {
+        while let Some(v) = seq.next_element_seed(Strict { repeated: self.repeated })? {
             out.push(v);
         }
         Ok(Value::Array(out))
@@ -86,10 +83,10 @@ impl<'de> Visitor<'de> for Strict<'_> {
         let mut out = Map::new();
         while let Some(key) = map.next_key::<String>()? {
             if out.contains_key(&key) {
-                *self.repeated.borrow_mut() = Some((self.parent, key));
+                *self.repeated.borrow_mut() = Some(key);
                 return Err(de::Error::custom("repeated key"));
             }
-            let value = map.next_value_seed(Strict { parent: Some(key.clone()), repeated: self.repeated })?;
+            let value = map.next_value_seed(Strict { repeated: self.repeated })?;
             out.insert(key, value);
         }
         Ok(Value::Object(out))
@@ -104,12 +101,12 @@ mod tests {
     fn repeated_keys_are_refused_at_every_depth_with_their_place() {
         assert_eq!(parse(r#"{"a": [1, {"b": null}], "c": "x"}"#).unwrap()["a"][1]["b"], Value::Null);
         let repeated = |text: &str| match parse(text) {
-            Err(JsonError::Repeated { parent, key, line, .. }) => (parent, key, line),
+            Err(JsonError::Repeated { key, line, .. }) => (key, line),
             other => panic!("{text}: {other:?}"),
         };
-        assert_eq!(repeated(r#"{"a": 1, "a": 2}"#), (None, "a".into(), 1));
-        assert_eq!(repeated("{\"t\": {\"x\": 1,\n \"x\": 1}}"), (Some("t".into()), "x".into(), 2));
-        assert_eq!(repeated(r#"{"t": [{"x": 1, "x": 1}]}"#), (Some("t".into()), "x".into(), 1));
+        assert_eq!(repeated(r#"{"a": 1, "a": 2}"#), ("a".into(), 1));
+        assert_eq!(repeated("{\"t\": {\"x\": 1,\n \"x\": 1}}"), ("x".into(), 2));
+        assert_eq!(repeated(r#"{"t": [{"x": 1, "x": 1}]}"#), ("x".into(), 1));
         assert!(matches!(parse("{\"a\": 1} x"), Err(JsonError::Syntax(_))));
         assert!(matches!(parse(&"[".repeat(100_000)), Err(JsonError::Syntax(m)) if m.contains("recursion")));
     }

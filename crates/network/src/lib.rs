@@ -11,8 +11,8 @@ mod model;
 mod names;
 mod weights;
 
-pub use config::{Config, ConfigError, CONFIG_KEYS, MAX_DEPTH, MAX_WIDTH, PATCH};
-pub use header::MAX_HEADER_BYTES;
+pub use config::{Config, ConfigError, CONFIG_KEYS, MAX_DEPTH, MAX_JSON_BYTES, MAX_WIDTH, PATCH};
+pub use header::{MAX_HEADER_BYTES, MAX_RANK};
 pub use init::{init_weights, SplitMix64};
 pub use model::{
     Attention, BasicBlock, Block, Conv2d, ConvTranspose2d, DptHead, Encoder, FeatureFusionBlock, LayerNorm,

@@ -108,42 +108,44 @@ fn decode(dtype: Dtype, bytes: &[u8]) -> Vec<f32> {
     }
 }
 
-/// Checks a file's tensor list against the one `config` implies. `entries` are
-/// `(name in the file, dtype, shape)`; returns, for each entry the network uses, its
-/// index and canonical name. Entries are examined in name order, so the first problem
+/// Checks a file's tensor list against the one `config` implies. `view` gives each
+/// entry's `(name in the file, dtype, shape)`; returns, for each entry the network uses,
+/// its index and canonical name. Entries are examined in name order, so the first problem
 /// reported does not depend on the file's layout.
-fn plan(
+fn plan<E>(
     config: &Config,
-    entries: &[(String, Dtype, Vec<usize>)],
+    entries: &[E],
+    view: impl Fn(&E) -> (&str, Dtype, &[usize]),
 ) -> Result<Vec<(usize, String)>, WeightsErrorKind> {
     let expected: HashMap<String, Vec<usize>> = expected_tensors(config).into_iter().collect();
     let mut order: Vec<usize> = (0..entries.len()).collect();
-    order.sort_by(|a, b| entries[*a].0.cmp(&entries[*b].0));
+    // Unstable (no scratch copy) but total: equal names keep their file order.
+    order.sort_unstable_by(|a, b| view(&entries[*a]).0.cmp(view(&entries[*b]).0).then(a.cmp(b)));
     let mut seen: HashMap<String, String> = HashMap::new();
     let mut used = Vec::new();
     for i in order {
-        let (name, dtype, shape) = &entries[i];
+        let (name, dtype, shape) = view(&entries[i]);
         let canonical = canonical_name(name);
         if is_ignored(&canonical) {
             continue;
         }
         if let Some(other) = seen.get(&canonical) {
-            return Err(WeightsErrorKind::DuplicateTensor { name: other.clone(), alias: name.clone() });
+            return Err(WeightsErrorKind::DuplicateTensor { name: other.clone(), alias: name.to_string() });
         }
         let Some(want) = expected.get(&canonical) else {
-            return Err(WeightsErrorKind::ExtraTensor { name: name.clone() });
+            return Err(WeightsErrorKind::ExtraTensor { name: name.to_string() });
         };
         if !matches!(dtype, Dtype::F32 | Dtype::F16 | Dtype::BF16) {
-            return Err(WeightsErrorKind::Dtype { name: name.clone(), dtype: format!("{dtype:?}") });
+            return Err(WeightsErrorKind::Dtype { name: name.to_string(), dtype: format!("{dtype:?}") });
         }
         if shape != want {
             return Err(WeightsErrorKind::Shape {
-                name: name.clone(),
+                name: name.to_string(),
                 expected: want.clone(),
-                found: shape.clone(),
+                found: shape.to_vec(),
             });
         }
-        seen.insert(canonical.clone(), name.clone());
+        seen.insert(canonical.clone(), name.to_string());
         used.push((i, canonical));
     }
     if let Some((name, _)) = expected_tensors(config).into_iter().find(|(n, _)| !seen.contains_key(n)) {
@@ -212,13 +214,11 @@ impl Weights {
         let fail = |kind: WeightsErrorKind| WeightsError { file: source.to_string(), kind };
         let container = header::read(bytes).map_err(fail)?;
         let config = read_config(container.metadata.as_ref()).map_err(fail)?;
-        let entries: Vec<_> =
-            container.tensors.iter().map(|e| (e.name.clone(), e.dtype, e.shape.clone())).collect();
-        let used = plan(&config, &entries).map_err(fail)?;
+        let used = plan(&config, &container.tensors, |e| (&e.name, e.dtype, &e.shape)).map_err(fail)?;
         let mut tensors = BTreeMap::new();
         for (i, canonical) in used {
             let e = &container.tensors[i];
-            let tensor = Tensor::new(e.shape.clone(), decode(e.dtype, e.data));
+            let tensor = Tensor::new(e.shape.clone(), decode(e.dtype, container.bytes(e)));
             check_values(&e.name, &tensor).map_err(fail)?;
             tensors.insert(canonical, tensor);
         }
@@ -230,8 +230,7 @@ impl Weights {
         let source = "<memory>".to_string();
         let fail = |kind| WeightsError { file: source.clone(), kind };
         config.validate().map_err(|e| fail(WeightsErrorKind::Config(e)))?;
-        let entries: Vec<_> = tensors.iter().map(|(n, t)| (n.clone(), Dtype::F32, t.shape.clone())).collect();
-        let used = plan(&config, &entries).map_err(fail)?;
+        let used = plan(&config, &tensors, |(n, t)| (n, Dtype::F32, &t.shape)).map_err(fail)?;
         let mut slots: Vec<Option<Tensor>> = tensors.into_iter().map(|(_, t)| Some(t)).collect();
         let mut out = BTreeMap::new();
         for (i, canonical) in used {
@@ -278,14 +277,17 @@ fn read_config(metadata: Option<&BTreeMap<String, String>>) -> Result<Config, We
     if format != FORMAT {
         return Err(WeightsErrorKind::Metadata {
             key: "format".into(),
-            message: format!("expected \"{FORMAT}\", found \"{format}\""),
+            message: format!("expected \"{FORMAT}\", found \"{}\"", header::clip(format)),
         });
     }
     let version = m.get("format_version").ok_or_else(|| missing("format_version"))?;
     if version != FORMAT_VERSION {
         return Err(WeightsErrorKind::Metadata {
             key: "format_version".into(),
-            message: format!("this build reads version \"{FORMAT_VERSION}\", found \"{version}\""),
+            message: format!(
+                "this build reads version \"{FORMAT_VERSION}\", found \"{}\"",
+                header::clip(version)
+            ),
         });
     }
     let config = m.get("config").ok_or_else(|| missing("config"))?;

@@ -6,7 +6,9 @@
 
 #![allow(dead_code)] // each including test uses the part it needs
 
-use s2smvs_network::{init_weights, Config, WeightsErrorKind, MAX_HEADER_BYTES, MAX_WIDTH};
+use s2smvs_network::{
+    init_weights, Config, WeightsErrorKind, MAX_HEADER_BYTES, MAX_JSON_BYTES, MAX_RANK, MAX_WIDTH,
+};
 use serde_json::Value;
 
 /// One tensor of a [`Builder`] file. `offsets` overrides the `data_offsets` the builder
@@ -163,12 +165,12 @@ macro_rules! for_each_row {
             empty, length_field_cut_short, header_cut_mid_json, header_longer_than_file,
             header_length_above_limit, header_length_u64_max, header_not_utf8, header_not_json,
             header_not_an_object, overlapping_offsets, gapped_offsets, offsets_past_the_end,
-            bytes_after_the_last_tensor, offsets_disagree_with_shape, tensor_entry_missing_offsets,
+            bytes_after_the_last_tensor, offsets_disagree_with_shape, shape_with_too_many_dimensions, tensor_entry_missing_offsets,
             unknown_dtype_name, tensor_listed_twice_in_the_header, encoder_and_pretrained_alias,
             missing_tensor, extra_tensor, misshapen_tensor, unsupported_dtype_i64, nan_values,
             inf_values, f16_infinity, negative_running_variance, missing_metadata, wrong_format,
             unknown_format_version, metadata_key_listed_twice, metadata_value_not_a_string,
-            missing_config, config_not_json, config_not_an_object, config_key_missing,
+            missing_config, config_text_above_the_limit, config_not_json, config_not_an_object, config_key_missing,
             unknown_config_key, config_key_listed_twice, config_value_not_an_integer,
             dim_not_divisible_by_heads, head_dim_not_a_multiple_of_4, head_steps_beyond_steps,
             head_steps_zero, patch_not_14, hypotheses_below_2, dim_above_the_limit,
@@ -286,6 +288,15 @@ pub fn offsets_disagree_with_shape() -> Row {
     let mut b = Builder::valid();
     b.entry("encoder.norm.weight").shape = vec![32];
     row(b.bytes(), "Format", &["encoder.norm.weight", "[32]", "128 bytes", "span 256 bytes"])
+}
+
+/// Refused while parsing, before the list can cost 8 bytes of memory per 2 of text.
+pub fn shape_with_too_many_dimensions() -> Row {
+    let mut b = Builder::valid();
+    let e = b.entry("head.norm.bias");
+    e.shape = vec![1; MAX_RANK + 1];
+    e.shape[0] = 16;
+    row(b.bytes(), "Format", &["head.norm.bias", &format!("more than {MAX_RANK} dimensions")])
 }
 
 pub fn tensor_entry_missing_offsets() -> Row {
@@ -411,6 +422,13 @@ pub fn missing_config() -> Row {
     let mut b = Builder::valid();
     b.metadata.as_mut().unwrap().retain(|(k, _)| k != "config");
     row(b.bytes(), "Metadata", &["metadata `config`", "missing"])
+}
+
+pub fn config_text_above_the_limit() -> Row {
+    let mut b = Builder::valid();
+    let padded = format!("{}{}", Config::tiny().to_json(), " ".repeat(MAX_JSON_BYTES));
+    b.set_metadata("config", &padded);
+    row(b.bytes(), "Config", &["config key `config`", &format!("above the {MAX_JSON_BYTES}-byte limit")])
 }
 
 pub fn config_not_json() -> Row {
