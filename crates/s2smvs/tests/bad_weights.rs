@@ -58,3 +58,17 @@ fn weights_path_is_a_folder() {
     let path = fresh_dir(TABLE, "folder-weights");
     refused_with("weights_path_is_a_folder", &path, &["not a regular file".into()]);
 }
+
+/// The table's unspoiled file runs: each row's refusal comes from its spoiling, not
+/// from something the tool dislikes in every file the builder writes.
+#[test]
+fn the_unspoiled_builder_file_reconstructs() {
+    let label = "unspoiled";
+    let weights = weights_file(label, &support::Builder::valid().bytes());
+    let out = fresh_dir(TABLE, label).join("out");
+    let mut args = reconstruct_args(scene(TABLE), &out);
+    args.extend(["--weights".to_string(), s(&weights).to_string()]);
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_s2smvs")).args(&args).output().unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    assert!(out.join("report.json").is_file());
+}
