@@ -54,7 +54,7 @@ struct Info {
 struct Shape(Vec<usize>);
 
 impl<'de> Deserialize<'de> for Shape {
-    fn deserialize<D: de::Deserializer<'de>>(d: D) -> Result<Shape, D::Error> {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Shape, D::Error> {
         struct Dims;
         impl<'de> Visitor<'de> for Dims {
             type Value = Shape;
@@ -80,8 +80,9 @@ fn format(message: impl Into<String>) -> WeightsErrorKind {
     WeightsErrorKind::Format(message.into())
 }
 
-/// Splits `bytes` into header and data and checks the structure. Nothing is allocated
-/// beyond what the header's own text holds.
+/// Splits `bytes` into header and data and checks the structure. The length field is
+/// checked against the limit and the file before anything is read, and the parse holds
+/// a small multiple of the header's length at most.
 pub(crate) fn read(bytes: &[u8]) -> Result<Container<'_>, WeightsErrorKind> {
     let len = bytes.len();
     let Some((prefix, rest)) = bytes.split_first_chunk::<8>() else {
@@ -187,7 +188,7 @@ impl<'de> Visitor<'de> for HeaderVisitor<'_> {
     fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<Parsed, A::Error> {
         let mut metadata = None;
         let mut seen_metadata = false;
-        let mut infos = Vec::new();
+        let mut entries = Vec::new();
         while let Some(name) = map.next_key::<String>()? {
             if name == "__metadata__" {
                 if seen_metadata {
@@ -199,7 +200,7 @@ impl<'de> Visitor<'de> for HeaderVisitor<'_> {
                 continue;
             }
             match map.next_value::<Info>() {
-                Ok(info) => infos.push(Entry {
+                Ok(info) => entries.push(Entry {
                     name,
                     dtype: info.dtype,
                     shape: info.shape.0,
@@ -211,7 +212,7 @@ impl<'de> Visitor<'de> for HeaderVisitor<'_> {
                 }
             }
         }
-        Ok((metadata, infos))
+        Ok((metadata, entries))
     }
 }
 
@@ -222,7 +223,7 @@ struct MetadataVisitor<'a> {
 
 impl<'de> DeserializeSeed<'de> for MetadataVisitor<'_> {
     type Value = Option<BTreeMap<String, String>>;
-    fn deserialize<D: de::Deserializer<'de>>(self, d: D) -> Result<Self::Value, D::Error> {
+    fn deserialize<D: Deserializer<'de>>(self, d: D) -> Result<Self::Value, D::Error> {
         let fault = self.fault;
         d.deserialize_any(self).inspect_err(|_| {
             fault.borrow_mut().get_or_insert(Fault::Metadata { key: "__metadata__".into(), repeated: false });

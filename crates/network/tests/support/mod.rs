@@ -169,7 +169,7 @@ macro_rules! for_each_row {
             unknown_dtype_name, tensor_listed_twice_in_the_header, encoder_and_pretrained_alias,
             missing_tensor, extra_tensor, misshapen_tensor, unsupported_dtype_i64, nan_values,
             inf_values, f16_infinity, negative_running_variance, missing_metadata, wrong_format,
-            unknown_format_version, metadata_key_listed_twice, metadata_value_not_a_string,
+            unknown_format_version, metadata_listed_twice, metadata_key_listed_twice, metadata_value_not_a_string,
             missing_config, config_text_above_the_limit, config_not_json, config_not_an_object, config_key_missing,
             unknown_config_key, config_key_listed_twice, config_value_not_an_integer,
             dim_not_divisible_by_heads, head_dim_not_a_multiple_of_4, head_steps_beyond_steps,
@@ -404,6 +404,13 @@ pub fn unknown_format_version() -> Row {
     let mut b = Builder::valid();
     b.set_metadata("format_version", "2");
     row(b.bytes(), "Metadata", &["`format_version`", "\"2\""])
+}
+
+/// A second, empty `__metadata__` object before the real one.
+pub fn metadata_listed_twice() -> Row {
+    let b = Builder::valid();
+    let header = b.header().replacen('{', r#"{"__metadata__":{},"#, 1);
+    row(file(header.as_bytes(), &b.data()), "Format", &["`__metadata__` is listed twice"])
 }
 
 pub fn metadata_key_listed_twice() -> Row {
