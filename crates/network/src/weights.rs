@@ -1,10 +1,11 @@
 //! Reading, validating and writing weights files (MODEL.md §6).
 
 use crate::config::{Config, ConfigError};
+use crate::header;
 use crate::names::{canonical_name, expected_tensors, is_ignored};
 use crate::{Tensor, FORMAT, FORMAT_VERSION};
 use safetensors::tensor::TensorView;
-use safetensors::{Dtype, SafeTensors};
+use safetensors::Dtype;
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
@@ -29,6 +30,9 @@ pub enum WeightsErrorKind {
     Dtype { name: String, dtype: String },
     /// A tensor whose shape is not the one the config implies.
     Shape { name: String, expected: Vec<usize>, found: Vec<usize> },
+    /// A tensor holding `count` values the network cannot compute with (`problem` says
+    /// which kind); `first` is the flat index of the first, holding `value`.
+    Values { name: String, problem: &'static str, count: usize, first: usize, value: f32 },
 }
 
 /// A refused weights file: `file` names it (`<memory>` for in-memory tensors).
@@ -59,6 +63,11 @@ impl std::fmt::Display for WeightsError {
             WeightsErrorKind::Shape { name, expected, found } => {
                 write!(f, "tensor `{name}` has shape {found:?}, expected {expected:?}")
             }
+            WeightsErrorKind::Values { name, problem, count, first, value } => write!(
+                f,
+                "tensor `{name}` holds {count} {problem} value{}; the first is {value} at flat index {first}",
+                if *count == 1 { "" } else { "s" }
+            ),
         }
     }
 }
@@ -99,48 +108,74 @@ fn decode(dtype: Dtype, bytes: &[u8]) -> Vec<f32> {
     }
 }
 
-/// Checks a file's tensor list against the one `config` implies. `entries` are
-/// `(name in the file, dtype, shape)`; returns, for each entry the network uses, its
-/// index and canonical name. Entries are examined in name order, so the first problem
+/// Checks a file's tensor list against the one `config` implies. `view` gives each
+/// entry's `(name in the file, dtype, shape)`; returns, for each entry the network uses,
+/// its index and canonical name. Entries are examined in name order, so the first problem
 /// reported does not depend on the file's layout.
-fn plan(
+fn plan<E>(
     config: &Config,
-    entries: &[(String, Dtype, Vec<usize>)],
+    entries: &[E],
+    view: impl Fn(&E) -> (&str, Dtype, &[usize]),
 ) -> Result<Vec<(usize, String)>, WeightsErrorKind> {
     let expected: HashMap<String, Vec<usize>> = expected_tensors(config).into_iter().collect();
     let mut order: Vec<usize> = (0..entries.len()).collect();
-    order.sort_by(|a, b| entries[*a].0.cmp(&entries[*b].0));
+    // Unstable (no scratch copy) but total: equal names keep their file order.
+    order.sort_unstable_by(|a, b| view(&entries[*a]).0.cmp(view(&entries[*b]).0).then(a.cmp(b)));
     let mut seen: HashMap<String, String> = HashMap::new();
     let mut used = Vec::new();
     for i in order {
-        let (name, dtype, shape) = &entries[i];
+        let (name, dtype, shape) = view(&entries[i]);
         let canonical = canonical_name(name);
         if is_ignored(&canonical) {
             continue;
         }
         if let Some(other) = seen.get(&canonical) {
-            return Err(WeightsErrorKind::DuplicateTensor { name: other.clone(), alias: name.clone() });
+            return Err(WeightsErrorKind::DuplicateTensor { name: other.clone(), alias: name.to_string() });
         }
         let Some(want) = expected.get(&canonical) else {
-            return Err(WeightsErrorKind::ExtraTensor { name: name.clone() });
+            return Err(WeightsErrorKind::ExtraTensor { name: name.to_string() });
         };
         if !matches!(dtype, Dtype::F32 | Dtype::F16 | Dtype::BF16) {
-            return Err(WeightsErrorKind::Dtype { name: name.clone(), dtype: format!("{dtype:?}") });
+            return Err(WeightsErrorKind::Dtype { name: name.to_string(), dtype: format!("{dtype:?}") });
         }
         if shape != want {
             return Err(WeightsErrorKind::Shape {
-                name: name.clone(),
+                name: name.to_string(),
                 expected: want.clone(),
-                found: shape.clone(),
+                found: shape.to_vec(),
             });
         }
-        seen.insert(canonical.clone(), name.clone());
+        seen.insert(canonical.clone(), name.to_string());
         used.push((i, canonical));
     }
     if let Some((name, _)) = expected_tensors(config).into_iter().find(|(n, _)| !seen.contains_key(n)) {
         return Err(WeightsErrorKind::MissingTensor { name });
     }
     Ok(used)
+}
+
+/// Refuses values no forward pass survives: a NaN or infinity anywhere poisons every
+/// output it reaches, and a negative BatchNorm variance makes the folded scale
+/// `γ/√(var+eps)` NaN (MODEL.md §3).
+fn check_values(name: &str, tensor: &Tensor) -> Result<(), WeightsErrorKind> {
+    let refuse = |problem: &'static str, bad: &dyn Fn(f32) -> bool| {
+        let count = tensor.data.iter().filter(|v| bad(**v)).count();
+        match tensor.data.iter().position(|v| bad(*v)) {
+            Some(first) => Err(WeightsErrorKind::Values {
+                name: name.to_string(),
+                problem,
+                count,
+                first,
+                value: tensor.data[first],
+            }),
+            None => Ok(()),
+        }
+    };
+    refuse("non-finite (NaN or infinite)", &|v| !v.is_finite())?;
+    if name.ends_with(".running_var") {
+        refuse("negative (impossible for a BatchNorm running variance)", &|v| v < 0.0)?;
+    }
+    Ok(())
 }
 
 /// A validated set of network weights, all widened to f32, under their canonical
@@ -159,33 +194,34 @@ impl Weights {
         let path = path.as_ref();
         let source = path.display().to_string();
         let fail = |kind: WeightsErrorKind| WeightsError { file: source.clone(), kind };
-        let io = |e: std::io::Error| fail(WeightsErrorKind::Io(e.to_string()));
-        let file = std::fs::File::open(path).map_err(io)?;
+        let io = |what: &str, e: std::io::Error| fail(WeightsErrorKind::Io(format!("cannot {what} it: {e}")));
+        let file = std::fs::File::open(path).map_err(|e| io("open", e))?;
+        // A directory opens on Unix, and mapping it fails with an obscure "no such device".
+        if !file.metadata().map_err(|e| io("inspect", e))?.is_file() {
+            return Err(fail(WeightsErrorKind::Io("not a regular file".into())));
+        }
         // SAFETY: the map is only read while this function runs, and every byte is
         // copied out (widened to f32) before it returns; a file truncated concurrently
         // by another process is the usual caveat of memory-mapped reading.
-        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(io)?;
+        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| io("map", e))?;
         Weights::from_bytes(&map, &source)
     }
 
     /// The validation of [`Weights::open`] on the bytes of a safetensors file; `source`
-    /// names it in errors.
+    /// names it in errors. Never panics, and allocates no more than the file's size
+    /// implies (the header's parse, then each used tensor widened to f32).
     pub fn from_bytes(bytes: &[u8], source: &str) -> Result<Weights, WeightsError> {
         let fail = |kind: WeightsErrorKind| WeightsError { file: source.to_string(), kind };
-        let format = |e: safetensors::SafeTensorError| fail(WeightsErrorKind::Format(e.to_string()));
-        let (_, metadata) = SafeTensors::read_metadata(bytes).map_err(format)?;
-        let config = read_config(metadata.metadata().as_ref()).map_err(fail)?;
-        let st = SafeTensors::deserialize(bytes).map_err(format)?;
-        let views: Vec<(String, TensorView)> = st.tensors();
-        let entries: Vec<_> = views.iter().map(|(n, v)| (n.clone(), v.dtype(), v.shape().to_vec())).collect();
-        let used = plan(&config, &entries).map_err(fail)?;
-        let tensors = used
-            .into_iter()
-            .map(|(i, canonical)| {
-                let v = &views[i].1;
-                (canonical, Tensor::new(v.shape().to_vec(), decode(v.dtype(), v.data())))
-            })
-            .collect();
+        let container = header::read(bytes).map_err(fail)?;
+        let config = read_config(container.metadata.as_ref()).map_err(fail)?;
+        let used = plan(&config, &container.tensors, |e| (&e.name, e.dtype, &e.shape)).map_err(fail)?;
+        let mut tensors = BTreeMap::new();
+        for (i, canonical) in used {
+            let e = &container.tensors[i];
+            let tensor = Tensor::new(e.shape.clone(), decode(e.dtype, container.bytes(e)));
+            check_values(&e.name, &tensor).map_err(fail)?;
+            tensors.insert(canonical, tensor);
+        }
         Ok(Weights { config, tensors, source: source.to_string() })
     }
 
@@ -194,11 +230,15 @@ impl Weights {
         let source = "<memory>".to_string();
         let fail = |kind| WeightsError { file: source.clone(), kind };
         config.validate().map_err(|e| fail(WeightsErrorKind::Config(e)))?;
-        let entries: Vec<_> = tensors.iter().map(|(n, t)| (n.clone(), Dtype::F32, t.shape.clone())).collect();
-        let used = plan(&config, &entries).map_err(fail)?;
+        let used = plan(&config, &tensors, |(n, t)| (n, Dtype::F32, &t.shape)).map_err(fail)?;
         let mut slots: Vec<Option<Tensor>> = tensors.into_iter().map(|(_, t)| Some(t)).collect();
-        let tensors = used.into_iter().map(|(i, c)| (c, slots[i].take().expect("each entry once"))).collect();
-        Ok(Weights { config, tensors, source })
+        let mut out = BTreeMap::new();
+        for (i, canonical) in used {
+            let tensor = slots[i].take().expect("plan lists each entry once");
+            check_values(&canonical, &tensor).map_err(fail)?;
+            out.insert(canonical, tensor);
+        }
+        Ok(Weights { config, tensors: out, source })
     }
 
     pub fn config(&self) -> &Config {
@@ -225,7 +265,7 @@ impl Weights {
     }
 }
 
-fn read_config(metadata: Option<&HashMap<String, String>>) -> Result<Config, WeightsErrorKind> {
+fn read_config(metadata: Option<&BTreeMap<String, String>>) -> Result<Config, WeightsErrorKind> {
     let missing = |key: &str| WeightsErrorKind::Metadata { key: key.into(), message: "missing".into() };
     let Some(m) = metadata else {
         return Err(WeightsErrorKind::Metadata {
@@ -237,14 +277,17 @@ fn read_config(metadata: Option<&HashMap<String, String>>) -> Result<Config, Wei
     if format != FORMAT {
         return Err(WeightsErrorKind::Metadata {
             key: "format".into(),
-            message: format!("expected \"{FORMAT}\", found \"{format}\""),
+            message: format!("expected \"{FORMAT}\", found \"{}\"", header::clip(format)),
         });
     }
     let version = m.get("format_version").ok_or_else(|| missing("format_version"))?;
     if version != FORMAT_VERSION {
         return Err(WeightsErrorKind::Metadata {
             key: "format_version".into(),
-            message: format!("this build reads version \"{FORMAT_VERSION}\", found \"{version}\""),
+            message: format!(
+                "this build reads version \"{FORMAT_VERSION}\", found \"{}\"",
+                header::clip(version)
+            ),
         });
     }
     let config = m.get("config").ok_or_else(|| missing("config"))?;
