@@ -4,6 +4,7 @@
 
 use crate::error::{InputError, Location};
 use crate::stems::{checked_relative_path, unique_stems};
+use crate::{colmap_binary, colmap_text};
 use crate::{InputScene, InputView, SparsePoint};
 use glam::{DMat3, DQuat, DVec3};
 use s2smvs_geometry::{Camera, Intrinsics};
@@ -102,34 +103,74 @@ pub(crate) struct RawPoint {
     pub track: Vec<u32>,
 }
 
-/// One encoding of the model: its file extension and its readers of the three files.
-pub(crate) struct Encoding {
-    pub ext: &'static str,
-    pub cameras: fn(&Path) -> Result<Vec<RawCamera>, InputError>,
-    pub images: fn(&Path) -> Result<Vec<RawImage>, InputError>,
-    pub points: fn(&Path) -> Result<Vec<RawPoint>, InputError>,
+/// The two encodings of a COLMAP model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ColmapEncoding {
+    /// `cameras.bin`, `images.bin`, `points3D.bin`.
+    Binary,
+    /// `cameras.txt`, `images.txt`, `points3D.txt`.
+    Text,
 }
 
-impl Encoding {
-    fn paths(&self, dir: &Path) -> [PathBuf; 3] {
-        ["cameras", "images", "points3D"].map(|f| dir.join(format!("{f}.{}", self.ext)))
+impl ColmapEncoding {
+    /// The paths of the three files in `dir`: cameras, images, points.
+    pub fn paths(self, dir: &Path) -> [PathBuf; 3] {
+        let ext = match self {
+            ColmapEncoding::Binary => "bin",
+            ColmapEncoding::Text => "txt",
+        };
+        ["cameras", "images", "points3D"].map(|f| dir.join(format!("{f}.{ext}")))
     }
 
     /// Whether `dir` holds all three files.
-    pub fn is_complete(&self, dir: &Path) -> bool {
+    pub(crate) fn is_complete(self, dir: &Path) -> bool {
         self.paths(dir).iter().all(|p| p.is_file())
     }
 
-    pub fn read(&self, dir: &Path) -> Result<RawModel, InputError> {
+    /// Parses the three files from disk; binary files are streamed.
+    pub(crate) fn read(self, dir: &Path) -> Result<RawModel, InputError> {
         let [cameras_path, images_path, points_path] = self.paths(dir);
-        Ok(RawModel {
-            cameras: (self.cameras)(&cameras_path)?,
-            images: (self.images)(&images_path)?,
-            points: (self.points)(&points_path)?,
-            cameras_path,
-            images_path,
-            points_path,
-        })
+        let (cameras, images, points) = match self {
+            ColmapEncoding::Binary => (
+                colmap_binary::parse_cameras(colmap_binary::open(&cameras_path)?)?,
+                colmap_binary::parse_images(colmap_binary::open(&images_path)?)?,
+                colmap_binary::parse_points(colmap_binary::open(&points_path)?)?,
+            ),
+            ColmapEncoding::Text => {
+                let read = |path: &Path| {
+                    std::fs::read(path).map_err(|source| InputError::Io { path: path.to_path_buf(), source })
+                };
+                (
+                    colmap_text::parse_cameras(&cameras_path, &read(&cameras_path)?)?,
+                    colmap_text::parse_images(&images_path, &read(&images_path)?)?,
+                    colmap_text::parse_points(&points_path, &read(&points_path)?)?,
+                )
+            }
+        };
+        Ok(RawModel { cameras_path, images_path, points_path, cameras, images, points })
+    }
+
+    /// Parses the three files' bytes (cameras, images, points), named in errors as
+    /// the files of `dir` would be.
+    pub(crate) fn parse(
+        self,
+        dir: &Path,
+        [cameras, images, points]: [&[u8]; 3],
+    ) -> Result<RawModel, InputError> {
+        let [cameras_path, images_path, points_path] = self.paths(dir);
+        let (cameras, images, points) = match self {
+            ColmapEncoding::Binary => (
+                colmap_binary::parse_cameras(colmap_binary::from_bytes(cameras, &cameras_path))?,
+                colmap_binary::parse_images(colmap_binary::from_bytes(images, &images_path))?,
+                colmap_binary::parse_points(colmap_binary::from_bytes(points, &points_path))?,
+            ),
+            ColmapEncoding::Text => (
+                colmap_text::parse_cameras(&cameras_path, cameras)?,
+                colmap_text::parse_images(&images_path, images)?,
+                colmap_text::parse_points(&points_path, points)?,
+            ),
+        };
+        Ok(RawModel { cameras_path, images_path, points_path, cameras, images, points })
     }
 }
 
@@ -143,6 +184,15 @@ pub(crate) struct RawModel {
     pub points: Vec<RawPoint>,
 }
 
+/// How far a quaternion's length may be from 1. COLMAP normalises before it writes
+/// (17 significant digits in text, exact doubles in binary), so its own files are off
+/// by ~1e-16; a hand-edited or exported file that rounds each component to 4
+/// decimals is off by at most 2e-4. Anything further is not a unit quaternion gone
+/// slightly astray but a wrong field (a translation read as a rotation, a corrupt
+/// record), and normalising it would silently invent a pose.
+const QUATERNION_TOLERANCE: f64 = 1e-3;
+
+/// `what` names the record and field, e.g. "image 5: translation".
 fn require_finite(values: &[f64], what: &str, path: &Path, at: Location) -> Result<(), InputError> {
     match values.iter().position(|v| !v.is_finite()) {
         None => Ok(()),
@@ -158,7 +208,7 @@ fn require_finite(values: &[f64], what: &str, path: &Path, at: Location) -> Resu
 fn convert_camera(camera: &RawCamera, path: &Path) -> Result<Camera, InputError> {
     let malformed =
         |reason: String| InputError::Malformed { path: path.to_path_buf(), at: camera.at, reason };
-    require_finite(&camera.params, "parameter", path, camera.at)?;
+    require_finite(&camera.params, &format!("camera {}: parameter", camera.id), path, camera.at)?;
     let intrinsics = camera.model.pinhole(&camera.params).ok_or_else(|| InputError::UnsupportedCamera {
         path: path.to_path_buf(),
         at: camera.at,
@@ -166,12 +216,15 @@ fn convert_camera(camera: &RawCamera, path: &Path) -> Result<Camera, InputError>
         model: camera.model.name,
     })?;
     if intrinsics.fx <= 0.0 || intrinsics.fy <= 0.0 {
-        return Err(malformed(format!("camera {} has a focal length that is not positive", camera.id)));
+        return Err(malformed(format!(
+            "camera {} has the focal length fx = {}, fy = {}, which is not positive",
+            camera.id, intrinsics.fx, intrinsics.fy
+        )));
     }
     let size = |v: u64| u32::try_from(v).ok().filter(|&v| v > 0);
     let (Some(width), Some(height)) = (size(camera.width), size(camera.height)) else {
         return Err(malformed(format!(
-            "camera {} has the image size {}x{}, outside 1..={}",
+            "camera {} has the image size {}x{} (WIDTH x HEIGHT), outside 1..={}",
             camera.id,
             camera.width,
             camera.height,
@@ -183,17 +236,20 @@ fn convert_camera(camera: &RawCamera, path: &Path) -> Result<Camera, InputError>
 
 /// Checks a world-to-camera COLMAP pose and turns it into `(R, t)`.
 fn convert_pose(image: &RawImage, path: &Path) -> Result<(DMat3, DVec3), InputError> {
-    require_finite(&image.qvec, "quaternion", path, image.at)?;
-    require_finite(&image.tvec, "translation", path, image.at)?;
+    require_finite(&image.qvec, &format!("image {}: quaternion", image.id), path, image.at)?;
+    require_finite(&image.tvec, &format!("image {}: translation", image.id), path, image.at)?;
     let [w, x, y, z] = image.qvec;
     let q = DQuat::from_xyzw(x, y, z, w);
-    // COLMAP normalises on read too; a zero quaternion has no rotation to normalise to.
     let norm = q.length();
-    if !(norm > 1e-12 && norm.is_finite()) {
+    if (norm - 1.0).abs() > QUATERNION_TOLERANCE {
         return Err(InputError::Malformed {
             path: path.to_path_buf(),
             at: image.at,
-            reason: format!("image {} has a quaternion of length {norm}, which is no rotation", image.id),
+            reason: format!(
+                "image {} has a quaternion of length {norm}, not a rotation (a unit quaternion, \
+                 to within {QUATERNION_TOLERANCE})",
+                image.id
+            ),
         });
     }
     Ok((DMat3::from_quat(q / norm), DVec3::from_array(image.tvec)))
@@ -262,8 +318,8 @@ pub(crate) fn assemble(model: RawModel, image_dir: &Path) -> Result<InputScene, 
         if !seen.insert(raw.id) {
             return Err(duplicate(path, raw.at, "point", raw.id));
         }
-        require_finite(&raw.xyz, "position", path, raw.at)?;
-        require_finite(&[raw.error], "error", path, raw.at)?;
+        require_finite(&raw.xyz, &format!("point {}: position", raw.id), path, raw.at)?;
+        require_finite(&[raw.error], &format!("point {}: ERROR", raw.id), path, raw.at)?;
         let mut track = raw
             .track
             .iter()

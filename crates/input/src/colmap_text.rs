@@ -3,7 +3,7 @@
 //! of whitespace rather than single spaces, and an image name is the rest of its line,
 //! so names with spaces survive (COLMAP writes them unquoted).
 
-use crate::colmap_model::{CameraModel, Encoding, RawCamera, RawImage, RawPoint};
+use crate::colmap_model::{CameraModel, RawCamera, RawImage, RawPoint};
 use crate::error::{InputError, Location};
 use std::path::Path;
 use std::str::FromStr;
@@ -89,10 +89,9 @@ impl Field for String {
     const KIND: &'static str = "text";
 }
 
-fn read_text(path: &Path) -> Result<String, InputError> {
-    let bytes = std::fs::read(path).map_err(|source| InputError::Io { path: path.to_path_buf(), source })?;
-    String::from_utf8(bytes).map_err(|e| {
-        let line = 1 + e.as_bytes()[..e.utf8_error().valid_up_to()].iter().filter(|&&b| b == b'\n').count();
+fn text<'a>(path: &Path, bytes: &'a [u8]) -> Result<&'a str, InputError> {
+    std::str::from_utf8(bytes).map_err(|e| {
+        let line = 1 + bytes[..e.valid_up_to()].iter().filter(|&&b| b == b'\n').count();
         InputError::Malformed {
             path: path.to_path_buf(),
             at: Location::Line(line),
@@ -109,10 +108,10 @@ fn data_lines(text: &str) -> impl Iterator<Item = (usize, &str)> {
         .filter(|(_, l)| !l.is_empty() && !l.starts_with('#'))
 }
 
-fn read_cameras(path: &Path) -> Result<Vec<RawCamera>, InputError> {
-    let text = read_text(path)?;
+pub(crate) fn parse_cameras(path: &Path, bytes: &[u8]) -> Result<Vec<RawCamera>, InputError> {
+    let text = text(path, bytes)?;
     let mut cameras = Vec::new();
-    for (number, line) in data_lines(&text) {
+    for (number, line) in data_lines(text) {
         let mut f = Fields::new(line, path, number);
         let id = f.next("CAMERA_ID")?;
         let name: String = f.next("MODEL")?;
@@ -139,8 +138,8 @@ fn read_cameras(path: &Path) -> Result<Vec<RawCamera>, InputError> {
     Ok(cameras)
 }
 
-fn read_images(path: &Path) -> Result<Vec<RawImage>, InputError> {
-    let text = read_text(path)?;
+pub(crate) fn parse_images(path: &Path, bytes: &[u8]) -> Result<Vec<RawImage>, InputError> {
+    let text = text(path, bytes)?;
     let mut lines = text.lines().enumerate().map(|(i, l)| (i + 1, l.trim()));
     let mut images = Vec::new();
     while let Some((number, line)) = lines.next() {
@@ -168,10 +167,10 @@ fn read_images(path: &Path) -> Result<Vec<RawImage>, InputError> {
     Ok(images)
 }
 
-fn read_points(path: &Path) -> Result<Vec<RawPoint>, InputError> {
-    let text = read_text(path)?;
+pub(crate) fn parse_points(path: &Path, bytes: &[u8]) -> Result<Vec<RawPoint>, InputError> {
+    let text = text(path, bytes)?;
     let mut points = Vec::new();
-    for (number, line) in data_lines(&text) {
+    for (number, line) in data_lines(text) {
         let mut f = Fields::new(line, path, number);
         let id = f.next("POINT3D_ID")?;
         let xyz = f.array("position")?;
@@ -189,6 +188,3 @@ fn read_points(path: &Path) -> Result<Vec<RawPoint>, InputError> {
     }
     Ok(points)
 }
-
-pub(crate) const TEXT: Encoding =
-    Encoding { ext: "txt", cameras: read_cameras, images: read_images, points: read_points };

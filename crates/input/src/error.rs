@@ -47,9 +47,12 @@ pub enum InputError {
     Json { path: PathBuf, field: String, reason: String },
     /// An image file that could not be decoded (or exceeds the decode limits).
     Image { path: PathBuf, source: image::ImageError },
+    /// An image file refused before decoding: no known format, a header outside the
+    /// decode limits, a truncated JPEG.
+    BadImage { path: PathBuf, reason: String },
     /// A decoded image whose pixel layout has no RGB reading here (e.g. floating point).
     UnsupportedPixels { path: PathBuf, color: String },
-    /// A decoded image whose size is not the size its camera was calibrated at.
+    /// An image whose size (from its header) is not the size its camera was calibrated at.
     SizeMismatch { path: PathBuf, image: (u32, u32), camera: (u32, u32) },
 }
 
@@ -89,7 +92,10 @@ impl fmt::Display for InputError {
                 write!(f, "{}, {at}: image {image_id} has the name {name:?}, which {reason}", path.display())
             }
             Self::Json { path, field, reason } => write!(f, "{}: {field}: {reason}", path.display()),
-            Self::Image { path, source } => write!(f, "{}: {source}", path.display()),
+            Self::Image { path, source } => {
+                write!(f, "{}: cannot decode the image: {source}", path.display())
+            }
+            Self::BadImage { path, reason } => write!(f, "{}: {reason}", path.display()),
             Self::UnsupportedPixels { path, color } => {
                 write!(
                     f,

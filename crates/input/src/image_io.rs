@@ -2,11 +2,18 @@
 
 use crate::error::InputError;
 use crate::InputView;
-use image::{DynamicImage, ImageReader, Limits};
+use image::{DynamicImage, ImageFormat, ImageReader, Limits};
+use std::io::{BufRead, Cursor, Seek};
 use std::path::Path;
 
-/// Decode limits: a hostile header cannot make the decoder reserve more than this.
+/// Decode limits, checked against the header before any pixel is decoded, so that a
+/// small file declaring a huge image (a decompression bomb) costs nothing. 120
+/// megapixels takes the largest camera sensors sold (~100 MP) and bounds the planar
+/// f32 copy to 1.4 GB; no side may exceed 16384, the most a GPU texture can hold.
 const MAX_SIDE: u32 = 16384;
+const MAX_PIXELS: u64 = 120_000_000;
+/// What the decoder itself may reserve (16-bit RGBA at 120 MP is 0.96 GB). Also the
+/// largest file read: a compressed image is never larger than its pixels.
 const MAX_DECODE_BYTES: u64 = 1 << 30;
 
 /// An RGB image, planar `[3, H, W]` (all of R, then G, then B; rows top to bottom),
@@ -26,21 +33,81 @@ impl RgbImage {
     }
 }
 
-fn reader(path: &Path) -> Result<ImageReader<std::io::BufReader<std::fs::File>>, InputError> {
-    let io = |source| InputError::Io { path: path.to_path_buf(), source };
+/// A reader for `inner`; with `limit_size`, the decoder refuses more than the limits
+/// on its own too (the header check below gives the clearer message first).
+fn reader<R: BufRead + Seek>(inner: R, path: &Path, limit_size: bool) -> Result<ImageReader<R>, InputError> {
     // The content, not the extension, decides the format: exports often mislabel files.
-    let mut reader = ImageReader::open(path).map_err(io)?.with_guessed_format().map_err(io)?;
+    let mut reader = ImageReader::new(inner)
+        .with_guessed_format()
+        .map_err(|source| InputError::Io { path: path.to_path_buf(), source })?;
     let mut limits = Limits::default();
-    limits.max_image_width = Some(MAX_SIDE);
-    limits.max_image_height = Some(MAX_SIDE);
+    if limit_size {
+        limits.max_image_width = Some(MAX_SIDE);
+        limits.max_image_height = Some(MAX_SIDE);
+    }
     limits.max_alloc = Some(MAX_DECODE_BYTES);
     reader.limits(limits);
     Ok(reader)
 }
 
-/// Width and height from the file's header, without decoding the pixels.
+/// Width and height from a header, refused when outside the decode limits.
+fn header_size<R: BufRead + Seek>(inner: R, path: &Path) -> Result<(u32, u32), InputError> {
+    let bad = |reason: String| InputError::BadImage { path: path.to_path_buf(), reason };
+    let reader = reader(inner, path, false)?;
+    if reader.format().is_none() {
+        return Err(bad("not a PNG or JPEG file (its first bytes match no image format)".into()));
+    }
+    // The size is checked here rather than left to the decoder's limits so that the
+    // message can say what the header declared.
+    let (width, height) =
+        reader.into_dimensions().map_err(|source| InputError::Image { path: path.to_path_buf(), source })?;
+    if width == 0 || height == 0 {
+        return Err(bad(format!("the header declares an empty {width}x{height} image")));
+    }
+    if width > MAX_SIDE || height > MAX_SIDE || u64::from(width) * u64::from(height) > MAX_PIXELS {
+        return Err(bad(format!(
+            "the header declares {width}x{height} pixels (width x height), more than the limit of \
+             {MAX_SIDE} per side and {MAX_PIXELS} in all; refused before decoding"
+        )));
+    }
+    Ok((width, height))
+}
+
+/// Width and height from the header of an image file held in memory, without decoding
+/// the pixels; refused, naming `path`, when the bytes are no PNG or JPEG or the size is
+/// outside the decode limits. [`load_image`] runs the same check first.
+pub fn image_header_size(path: &Path, bytes: &[u8]) -> Result<(u32, u32), InputError> {
+    header_size(Cursor::new(bytes), path)
+}
+
+/// [`image_header_size`] of a file, reading only its header.
 pub(crate) fn image_size(path: &Path) -> Result<(u32, u32), InputError> {
-    reader(path)?.into_dimensions().map_err(|source| InputError::Image { path: path.to_path_buf(), source })
+    let file =
+        std::fs::File::open(path).map_err(|source| InputError::Io { path: path.to_path_buf(), source })?;
+    header_size(std::io::BufReader::new(file), path)
+}
+
+/// The whole file, refused unread when it is larger than any image within the limits.
+fn read_image_file(path: &Path) -> Result<Vec<u8>, InputError> {
+    let io = |source| InputError::Io { path: path.to_path_buf(), source };
+    let len = std::fs::metadata(path).map_err(io)?.len();
+    if len > MAX_DECODE_BYTES {
+        return Err(InputError::BadImage {
+            path: path.to_path_buf(),
+            reason: format!("the file has {len} bytes, more than the {MAX_DECODE_BYTES} an image within the decode limits can take"),
+        });
+    }
+    std::fs::read(path).map_err(io)
+}
+
+/// Whether a JPEG's end-of-image marker follows its last scan. The JPEG decoder fills
+/// a truncated scan with grey and reports success, so a cut file would otherwise give
+/// a silently wrong image. Entropy-coded data escapes every 0xFF byte, so the last
+/// `FF DA` (start of scan) and `FF D9` (end of image) in the file are markers; an EXIF
+/// thumbnail's own markers come before the main image's scan.
+fn jpeg_is_complete(bytes: &[u8]) -> bool {
+    let last = |marker: u8| bytes.windows(2).rposition(|w| w == [0xFF, marker]);
+    matches!((last(0xDA), last(0xD9)), (Some(scan), Some(end)) if end > scan)
 }
 
 /// Samples of `channels` per pixel to planar RGB: grey (1 or 2 channels) is
@@ -58,12 +125,21 @@ fn planar<T: Copy>(samples: &[T], channels: usize, pixels: usize, to_unit: impl 
     data
 }
 
-/// Decodes an 8- or 16-bit grey, grey+alpha, RGB or RGBA image (PNG or JPEG) to
-/// planar RGB in [0, 1] (`v / 255` or `v / 65535`; no colour management, no EXIF
-/// rotation: the pixels as stored, which is what COLMAP calibrated).
-pub fn load_image(path: &Path) -> Result<RgbImage, InputError> {
-    let decoded =
-        reader(path)?.decode().map_err(|source| InputError::Image { path: path.to_path_buf(), source })?;
+/// Decodes an 8- or 16-bit grey, grey+alpha, RGB or RGBA image (PNG or JPEG) held in
+/// memory to planar RGB in [0, 1] (`v / 255` or `v / 65535`; no colour management, no
+/// EXIF rotation: the pixels as stored, which is what COLMAP calibrated). The header is
+/// checked against the decode limits first ([`image_header_size`]) and a JPEG cut
+/// short is refused; `path` only names the image in errors.
+pub fn decode_image(path: &Path, bytes: &[u8]) -> Result<RgbImage, InputError> {
+    image_header_size(path, bytes)?;
+    let reader = reader(Cursor::new(bytes), path, true)?;
+    if reader.format() == Some(ImageFormat::Jpeg) && !jpeg_is_complete(bytes) {
+        return Err(InputError::BadImage {
+            path: path.to_path_buf(),
+            reason: "the JPEG data stops before its end-of-image marker; the file is truncated".into(),
+        });
+    }
+    let decoded = reader.decode().map_err(|source| InputError::Image { path: path.to_path_buf(), source })?;
     let (width, height) = (decoded.width(), decoded.height());
     let pixels = width as usize * height as usize;
     let channels = usize::from(decoded.color().channel_count());
@@ -88,19 +164,22 @@ pub fn load_image(path: &Path) -> Result<RgbImage, InputError> {
     Ok(RgbImage { width, height, data })
 }
 
-/// [`load_image`] for a view, refusing an image whose size is not its camera's: the
-/// intrinsics would not describe its pixels.
+/// [`decode_image`] of a file.
+pub fn load_image(path: &Path) -> Result<RgbImage, InputError> {
+    decode_image(path, &read_image_file(path)?)
+}
+
+/// [`load_image`] for a view, refusing an image whose size is not its camera's (the
+/// intrinsics would not describe its pixels) from the header, before decoding.
 pub fn load_view_image(view: &InputView) -> Result<RgbImage, InputError> {
-    let image = load_image(&view.image_path)?;
+    let path = &view.image_path;
+    let bytes = read_image_file(path)?;
+    let size = image_header_size(path, &bytes)?;
     let camera = (view.camera.width, view.camera.height);
-    if (image.width, image.height) != camera {
-        return Err(InputError::SizeMismatch {
-            path: view.image_path.clone(),
-            image: (image.width, image.height),
-            camera,
-        });
+    if size != camera {
+        return Err(InputError::SizeMismatch { path: path.clone(), image: size, camera });
     }
-    Ok(image)
+    decode_image(path, &bytes)
 }
 
 /// Source taps of one output sample along one axis: the first index and its weights.

@@ -29,8 +29,13 @@ use std::path::{Path, PathBuf};
 /// are off by ~1e-5; anything worse is not a rotation matrix.
 const ROTATION_TOLERANCE: f64 = 1e-4;
 
+/// Gives the width and height of the image at a path, from its header.
+pub type ImageSize<'a> = &'a dyn Fn(&Path) -> Result<(u32, u32), InputError>;
+
 struct Json<'a> {
     path: &'a Path,
+    /// Where the width and height of an image without them come from.
+    image_size: ImageSize<'a>,
 }
 
 impl Json<'_> {
@@ -141,6 +146,10 @@ impl Json<'_> {
             .as_str()
             .filter(|p| !p.is_empty())
             .ok_or_else(|| self.error(&format!("{field}.path"), "must be a non-empty string"))?;
+        if name.contains(char::is_control) {
+            // No file system takes a NUL, and a newline or escape garbles every message.
+            return Err(self.error(&format!("{field}.path"), "must not contain control characters"));
+        }
         let image_path = dir.join(name);
         let intrinsics = self.intrinsics(get("K")?, &format!("{field}.K"))?;
         let rotation = self.rotation(get("R")?, &format!("{field}.R"))?;
@@ -149,7 +158,7 @@ impl Json<'_> {
             (Some(w), Some(h)) => {
                 (self.size(w, &format!("{field}.width"))?, self.size(h, &format!("{field}.height"))?)
             }
-            (None, None) => image_size(&image_path).map_err(|e| {
+            (None, None) => (self.image_size)(&image_path).map_err(|e| {
                 self.error(
                     &format!("{field}.path"),
                     format!("no width and height given, and reading them failed: {e}"),
@@ -170,10 +179,22 @@ impl Json<'_> {
 /// Views in list order; `points` become [`SparsePoint`]s with no colour (black), no
 /// error (0) and no views, since the file gives only positions.
 pub fn read_camera_json(path: &Path) -> Result<InputScene, InputError> {
-    let json = Json { path };
-    let text = std::fs::read_to_string(path)
-        .map_err(|source| InputError::Io { path: path.to_path_buf(), source })?;
-    let root: Value = serde_json::from_str(&text).map_err(|e| {
+    let bytes = std::fs::read(path).map_err(|source| InputError::Io { path: path.to_path_buf(), source })?;
+    parse_camera_json(path, &bytes, &image_size)
+}
+
+/// [`read_camera_json`] on the file's bytes, held in memory: `path` names the file in
+/// errors and is the folder relative image paths resolve against; `image_size` gives
+/// the width and height of an image the file gives none for ([`read_camera_json`]
+/// reads the image's header; a caller without the images, such as a fuzz target,
+/// may answer anything).
+pub fn parse_camera_json(
+    path: &Path,
+    bytes: &[u8],
+    image_size: ImageSize<'_>,
+) -> Result<InputScene, InputError> {
+    let json = Json { path, image_size };
+    let root: Value = serde_json::from_slice(bytes).map_err(|e| {
         json.error(&format!("line {} column {}", e.line(), e.column()), format!("not valid JSON: {e}"))
     })?;
     let root = json.object(&root, "(top level)", &["images", "points"])?;

@@ -15,6 +15,11 @@
 //! Everything read here is untrusted: malformed input of any kind gives an
 //! [`InputError`] that names the file and the line, record or field at fault, never a
 //! panic or an allocation sized by a number the file merely claims.
+//!
+//! Each file reader has a twin on bytes already in memory ([`parse_colmap`],
+//! [`parse_camera_json`], [`image_header_size`], [`decode_image`]) that the reader
+//! itself goes through (the binary model is streamed through the same parser), so
+//! the fuzz targets in `fuzz/` exercise exactly the code that reads users' files.
 
 mod colmap_binary;
 mod colmap_model;
@@ -24,9 +29,10 @@ mod image_io;
 mod json;
 mod stems;
 
+pub use colmap_model::ColmapEncoding;
 pub use error::{InputError, Location};
-pub use image_io::{load_image, load_view_image, resize_image, RgbImage};
-pub use json::read_camera_json;
+pub use image_io::{decode_image, image_header_size, load_image, load_view_image, resize_image, RgbImage};
+pub use json::{parse_camera_json, read_camera_json, ImageSize};
 
 use s2smvs_geometry::Camera;
 use std::path::{Path, PathBuf};
@@ -83,10 +89,24 @@ impl InputScene {
 /// refused with the camera id and model named.
 pub fn read_colmap(sparse_dir: &Path, image_dir: &Path) -> Result<InputScene, InputError> {
     let Some(encoding) =
-        [&colmap_binary::BINARY, &colmap_text::TEXT].into_iter().find(|e| e.is_complete(sparse_dir))
+        [ColmapEncoding::Binary, ColmapEncoding::Text].into_iter().find(|e| e.is_complete(sparse_dir))
     else {
         return Err(InputError::NoModel { dir: sparse_dir.to_path_buf() });
     };
-    let model = encoding.read(sparse_dir)?;
-    colmap_model::assemble(model, image_dir)
+    colmap_model::assemble(encoding.read(sparse_dir)?, image_dir)
+}
+
+/// [`read_colmap`] on the bytes of a model's three files (`cameras`, `images`,
+/// `points`) already in memory, for callers that do not have them on disk (the fuzz
+/// targets). Errors name the files as [`ColmapEncoding::paths`] of `sparse_dir` would;
+/// nothing is read from disk.
+pub fn parse_colmap(
+    encoding: ColmapEncoding,
+    sparse_dir: &Path,
+    cameras: &[u8],
+    images: &[u8],
+    points: &[u8],
+    image_dir: &Path,
+) -> Result<InputScene, InputError> {
+    colmap_model::assemble(encoding.parse(sparse_dir, [cameras, images, points])?, image_dir)
 }

@@ -112,6 +112,10 @@ pub(crate) fn checked_relative_path(name: &str) -> Result<&Path, &'static str> {
         Err("is empty")
     } else if name.contains('\0') {
         Err("contains a NUL character")
+    } else if name.contains(char::is_control) {
+        // A newline or escape sequence in a file name garbles every message and log
+        // that prints it, and COLMAP's text format cannot even write one back.
+        Err("contains a control character")
     } else if name.starts_with(['/', '\\'])
         || path.is_absolute()
         || path.components().any(|c| matches!(c, Component::Prefix(_)))
@@ -176,7 +180,17 @@ mod tests {
         assert!(checked_relative_path("sub/IMG.jpg").is_ok());
         assert!(checked_relative_path("./IMG.jpg").is_ok());
         assert!(checked_relative_path("a..b.jpg").is_ok());
-        for bad in ["", "/etc/passwd", "\\share\\x.jpg", "../x.jpg", "a/../../x.jpg", "a\\..\\x", "x\0.jpg"] {
+        for bad in [
+            "",
+            "/etc/passwd",
+            "\\share\\x.jpg",
+            "../x.jpg",
+            "a/../../x.jpg",
+            "a\\..\\x",
+            "x\0.jpg",
+            "a\tb.jpg",
+            "a\x1b[2J.jpg",
+        ] {
             assert!(checked_relative_path(bad).is_err(), "{bad:?}");
         }
     }

@@ -165,10 +165,11 @@ fn model() -> TestModel {
                 name: "left/IMG_1.jpg".into(),
                 points2d: vec![(10.5, 20.25, 1), (30.0, 40.0, -1)],
             },
-            // 90° about z, stored with length 2: the reader must normalise it.
+            // 90° about z, stored with length 1.0005 (components rounded by an
+            // exporter): within the tolerance, so the reader must normalise it.
             TestImage {
                 id: 3,
-                q: [2.0 * s, 0.0, 0.0, 2.0 * s],
+                q: [1.0005 * s, 0.0, 0.0, 1.0005 * s],
                 t: [0.5, -0.25, 1.0],
                 camera_id: 2,
                 name: "right/IMG_1.jpg".into(),
@@ -176,7 +177,7 @@ fn model() -> TestModel {
             },
             TestImage {
                 id: 5,
-                q: [0.9, 0.1, -0.2, 0.3],
+                q: [0.9, 0.1, -0.2, 0.14f64.sqrt()],
                 t: [-1.0, 0.0, 0.125],
                 camera_id: 7,
                 name: "my photo.png".into(),
@@ -364,10 +365,12 @@ fn non_finite_values_and_empty_models_are_refused() {
         assert!(msg.contains("camera 7") && msg.contains("focal length"), "{msg}");
     }
 
-    let mut m = model();
-    m.images[0].q = [0.0; 4];
-    for msg in both_fail(&m) {
-        assert!(msg.contains("image 9") && msg.contains("quaternion"), "{msg}");
+    for q in [[0.0; 4], [2.0, 0.0, 0.0, 0.0], [0.998, 0.0, 0.0, 0.0]] {
+        let mut m = model();
+        m.images[0].q = q;
+        for msg in both_fail(&m) {
+            assert!(msg.contains("image 9") && msg.contains("quaternion of length"), "{msg}");
+        }
     }
 
     let mut m = model();

@@ -6,7 +6,9 @@ use common::TempDir;
 use glam::{DMat3, DVec3};
 use image::{ImageBuffer, Luma, LumaA, Rgb, Rgba};
 use s2smvs_geometry::{Camera, Intrinsics};
-use s2smvs_input::{load_image, load_view_image, read_camera_json, InputError, InputView};
+use s2smvs_input::{
+    decode_image, image_header_size, load_image, load_view_image, read_camera_json, InputError, InputView,
+};
 use std::path::Path;
 
 fn write_json(dir: &Path, json: &str) -> std::path::PathBuf {
@@ -197,7 +199,8 @@ fn broken_missing_or_oversized_images_are_errors_naming_the_file() {
     let missing = dir.path().join("missing.jpg");
     assert!(matches!(load_image(&missing), Err(InputError::Io { .. })));
 
-    // A valid header claiming 20000 x 20000 RGB pixels (1.2 GB), no pixel data.
+    // A valid header claiming 20000 x 20000 RGB pixels (1.2 GB) and an empty IDAT:
+    // refused from the header, naming the size it declares.
     let mut ihdr = b"IHDR".to_vec();
     ihdr.extend_from_slice(&20000u32.to_be_bytes());
     ihdr.extend_from_slice(&20000u32.to_be_bytes());
@@ -207,8 +210,46 @@ fn broken_missing_or_oversized_images_are_errors_naming_the_file() {
     png.extend_from_slice(&ihdr);
     png.extend_from_slice(&crc32(&ihdr).to_be_bytes());
     let huge = dir.path().join("huge.png");
+    // Without any IDAT the header is incomplete: still an error naming the file.
+    std::fs::write(&huge, &png).unwrap();
+    assert!(load_image(&huge).unwrap_err().to_string().contains("huge.png"));
+    png.extend_from_slice(&0u32.to_be_bytes());
+    png.extend_from_slice(b"IDAT");
+    png.extend_from_slice(&crc32(b"IDAT").to_be_bytes());
     std::fs::write(&huge, &png).unwrap();
     let err = load_image(&huge).unwrap_err();
-    assert!(matches!(&err, InputError::Image { source: image::ImageError::Limits(_), .. }), "{err:?}");
-    assert!(err.to_string().contains("huge.png"));
+    assert!(matches!(&err, InputError::BadImage { .. }), "{err:?}");
+    let msg = err.to_string();
+    assert!(
+        msg.contains("huge.png") && msg.contains("20000x20000") && msg.contains("before decoding"),
+        "{msg}"
+    );
+    assert_eq!(image_header_size(&huge, &png).unwrap_err().to_string(), msg);
+}
+
+#[test]
+fn truncated_jpegs_and_pngs_are_refused() {
+    let dir = TempDir::new("truncated");
+    let img = ImageBuffer::from_fn(40, 30, |x, y| Rgb([(x * 6) as u8, (y * 8) as u8, 90u8]));
+    let mut jpeg = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut jpeg), image::ImageFormat::Jpeg).unwrap();
+    let mut png = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+    let path = dir.path().join("x.jpg");
+    assert_eq!(decode_image(&path, &jpeg).unwrap().width, 40);
+    assert_eq!(decode_image(&path, &png).unwrap().width, 40);
+    // Every cut past the header (the size is readable) must still be refused: the
+    // JPEG decoder alone would fill the missing scan with grey.
+    let header =
+        |bytes: &[u8]| (1..bytes.len()).find(|&n| image_header_size(&path, &bytes[..n]).is_ok()).unwrap();
+    // A PNG cut in its last 20 bytes (IEND, the chunk CRC, zlib's Adler-32, which the
+    // decoder does not check) may still hold every pixel.
+    for (bytes, keep) in [(&jpeg, 1), (&png, 20)] {
+        for len in header(bytes)..bytes.len() - keep {
+            let err = decode_image(&path, &bytes[..len]).expect_err("a truncated image must be refused");
+            assert!(err.to_string().contains("x.jpg"), "{err}");
+        }
+    }
+    let msg = decode_image(&path, &jpeg[..jpeg.len() - 2]).unwrap_err().to_string();
+    assert!(msg.contains("truncated"), "{msg}");
 }
