@@ -39,8 +39,8 @@ pub struct ChunkMaps {
 /// `ClassicalSettings::default()`.
 pub fn choose(gpu: &Gpu, weights: Option<&Path>) -> Result<Engine, ToolError> {
     if let Some(path) = weights {
-        let model = s2smvs_network::Model::open(path)
-            .map_err(|e| ToolError::Invalid(format!("--weights: {e}")))?;
+        let model =
+            s2smvs_network::Model::open(path).map_err(|e| ToolError::Invalid(format!("--weights: {e}")))?;
         let config = serde_json::from_str(&model.config.to_json()).unwrap_or_default();
         let network = NetworkGpu::new(gpu, &model).map_err(|source| ToolError::Engine {
             context: format!("uploading {}", path.display()),
