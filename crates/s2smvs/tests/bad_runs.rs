@@ -249,7 +249,7 @@ fn unreadable_weights_leave_the_earlier_run_untouched() {
     fs::write(&weights, b"not a safetensors file").unwrap();
     let out = previous_run_copy(TABLE, "bad-weights");
     let args = with(reconstruct_args(scene(TABLE), &out), &["--weights", s(&weights)]);
-    assert_refused(&strs(&args), Some(&out), &[&format!("--weights {}", s(&weights))]);
+    assert_refused(&strs(&args), Some(&out), &["--weights", &format!("weights file {}", s(&weights))]);
 }
 
 /// A size whose point maps alone exceed any adapter's binding limit (3 views at
