@@ -93,8 +93,10 @@ fn splitting_tensors_over_bindings_changes_nothing() {
     assert_eq!(whole, split);
 }
 
-/// A view count beyond what four feature pages can bind is refused with an error that
-/// names the tensor, not truncated.
+/// Six views whose tensors exceed the binding limit (the features need more than four
+/// pages of one view each; the point maps, a single tensor, do not fit either) are refused
+/// before any work with an error that names the first tensor the preflight
+/// (`Classical::check_fits`) finds too large, the point maps, never truncated.
 #[test]
 fn tensors_beyond_the_binding_limit_are_refused_by_name() {
     let cams = fronto_parallel_rig(6, 64, 48);
@@ -106,7 +108,7 @@ fn tensors_beyond_the_binding_limit_are_refused_by_name() {
     let range = DepthRange::from_baselines(&cams).unwrap();
     match classical.reconstruct(&gpu, &views, range, &ClassicalSettings::default()) {
         Err(s2smvs::EngineError::Gpu(s2smvs::GpuError::TensorTooLarge { name, .. })) => {
-            assert_eq!(name, "features")
+            assert_eq!(name, "points")
         }
         Err(e) => panic!("unexpected error {e}"),
         Ok(_) => panic!("six views cannot fit four pages of one view each"),

@@ -511,7 +511,7 @@ fn unreadable_weights_are_refused_naming_the_file() {
     ]);
     assert_eq!(code, Some(1));
     assert!(
-        stderr[0].contains("--weights model.safetensors") && stderr[0].contains("model.safetensors:"),
+        stderr[0].contains("--weights") && stderr[0].contains("weights file model.safetensors:"),
         "{stderr:?}"
     );
     assert!(!out.exists());
