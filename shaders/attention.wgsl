@@ -5,15 +5,17 @@
 // stored: each query keeps a running max m, a running sum l of exp(s − m) and the
 // exp-weighted sum of values, rescaled by exp(m_old − m_new) when the max grows, and
 // divides by l at the end. q and k arrive already normalised and rotated (the frame
-// block's q/k LayerNorm and RoPE: normalization.wgsl, qk_norm_rope).
+// block's q/k LayerNorm and RoPE: normalization.wgsl, head_norm_rope).
 //
-// Layouts: qkv [batches·tokens, 3, heads, head_dim] as vec4, the qkv Linear output read
-// directly (q, k, v per token, DINOv2 order); out [batches·tokens, heads·head_dim] as
-// vec4 (PyTorch's transpose(1, 2).reshape(B, N, C)). head_dim is the pipeline constant
+// Layouts: q, k, v and out [batches·tokens, heads·head_dim] as vec4 (the q, k and v
+// Linear outputs as they are; out as PyTorch's transpose(1, 2).reshape(B, N, C)). q, k
+// and v are three bindings rather than one fused qkv so that each fits a storage binding
+// on its own: at 16 base-size views the fused [V·N, 3C] is 230 MB, above lavapipe's
+// 128 MiB, while q, k and v are 77 MB each. head_dim is the pipeline constant
 // HEAD_DIM, one of 16, 32, 48, 64: a head is held as four mat4 (16 values each), those
 // past HEAD_DIM folded away at pipeline creation.
 //
-// Bindings: 0 params, 1 qkv (read), 2 out (rw).
+// Bindings: 0 params, 1 q, 2 k, 3 v (read), 4 out (rw).
 // Variants, picked per adapter by the host:
 // - attention_registers (CPU rasterisers such as lavapipe): every storage load there is
 //   a scalar loop over the SIMD lanes, so each invocation serves QUERIES = 16 consecutive
@@ -36,8 +38,10 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
-@group(0) @binding(1) var<storage, read> qkv: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read_write> out: array<vec4<f32>>;
+@group(0) @binding(1) var<storage, read> q: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> k: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> v: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> out: array<vec4<f32>>;
 
 // One head vector as four mat4: part i holds dimensions 16i … 16i + 15, its column j
 // dimensions 16i + 4j … 16i + 4j + 3.
@@ -63,22 +67,35 @@ fn quads() -> u32 {
     return HEAD_DIM / 4u;
 }
 
-// Offset (in vec4) of head `head` of row `which` (0 q, 1 k, 2 v) of token `token`.
-fn head_offset(token: u32, which: u32, head: u32) -> u32 {
-    return ((token * 3u + which) * params.heads + head) * quads();
+const Q: u32 = 0u;
+const K: u32 = 1u;
+const V: u32 = 2u;
+
+// Offset (in vec4) of head `head` of token `token` in q, k, v or out.
+fn head_offset(token: u32, head: u32) -> u32 {
+    return (token * params.heads + head) * quads();
 }
 
-fn load_part(at: u32) -> mat4x4<f32> {
-    return mat4x4<f32>(qkv[at], qkv[at + 1u], qkv[at + 2u], qkv[at + 3u]);
+// WGSL functions cannot take storage pointers, so the tensor is picked by `which` (Q, K
+// or V); every call in the registers kernel passes a constant, which folds away.
+fn load_vec(which: u32, at: u32) -> vec4<f32> {
+    if (which == Q) { return q[at]; }
+    if (which == K) { return k[at]; }
+    return v[at];
+}
+
+fn load_part(which: u32, at: u32) -> mat4x4<f32> {
+    return mat4x4<f32>(load_vec(which, at), load_vec(which, at + 1u), load_vec(which, at + 2u),
+                       load_vec(which, at + 3u));
 }
 
 // Parts past HEAD_DIM stay zero (the branches fold at pipeline creation).
-fn load_head(at: u32) -> Head {
+fn load_head(which: u32, at: u32) -> Head {
     var h: Head;
-    h.part0 = load_part(at);
-    if (HEAD_DIM > 16u) { h.part1 = load_part(at + 4u); }
-    if (HEAD_DIM > 32u) { h.part2 = load_part(at + 8u); }
-    if (HEAD_DIM > 48u) { h.part3 = load_part(at + 12u); }
+    h.part0 = load_part(which, at);
+    if (HEAD_DIM > 16u) { h.part1 = load_part(which, at + 4u); }
+    if (HEAD_DIM > 32u) { h.part2 = load_part(which, at + 8u); }
+    if (HEAD_DIM > 48u) { h.part3 = load_part(which, at + 12u); }
     return h;
 }
 
@@ -128,7 +145,7 @@ fn attend(query: Query, k0: Head, v0: Head, k1: Head, v1: Head, second: bool) ->
 // last one and are never stored), its q scaled.
 fn start_query(first: u32, token: u32, head: u32) -> Query {
     var query: Query;
-    let h = load_head(head_offset(first + min(token, params.tokens - 1u), 0u, head));
+    let h = load_head(Q, head_offset(first + min(token, params.tokens - 1u), head));
     let s = params.scale;
     query.q = Head(h.part0 * s, h.part1 * s, h.part2 * s, h.part3 * s);
     query.running = vec2(NONE, 0.0);
@@ -139,7 +156,7 @@ fn finish_query(first: u32, token: u32, head: u32, query: Query) {
     if (token >= params.tokens) {
         return;
     }
-    let at = ((first + token) * params.heads + head) * quads();
+    let at = head_offset(first + token, head);
     let inverse = 1.0 / query.running.y;
     let acc = query.acc;
     for (var j = 0u; j < 4u; j++) {
@@ -209,10 +226,10 @@ fn attention_registers(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_inv
     for (var j = 0u; j < n; j += 2u) {
         let second = j + 1u < n;
         let j1 = first + min(j + 1u, n - 1u);
-        let k0 = load_head(head_offset(first + j, 1u, head));
-        let v0 = load_head(head_offset(first + j, 2u, head));
-        let k1 = load_head(head_offset(j1, 1u, head));
-        let v1 = load_head(head_offset(j1, 2u, head));
+        let k0 = load_head(K, head_offset(first + j, head));
+        let v0 = load_head(V, head_offset(first + j, head));
+        let k1 = load_head(K, head_offset(j1, head));
+        let v1 = load_head(V, head_offset(j1, head));
         g0 = attend_group(g0, k0, v0, k1, v1, second);
         g1 = attend_group(g1, k0, v0, k1, v1, second);
         g2 = attend_group(g2, k0, v0, k1, v1, second);
@@ -265,7 +282,7 @@ fn attention_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
             let is_value = slot >= TILE_KEYS;
             let key = first + min(j0 + slot % TILE_KEYS, n - 1u);
             if (quad < quads()) {
-                tile[e] = qkv[head_offset(key, select(1u, 2u, is_value), head) + quad];
+                tile[e] = load_vec(select(K, V, is_value), head_offset(key, head) + quad);
             }
         }
         workgroupBarrier();

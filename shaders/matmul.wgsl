@@ -5,6 +5,9 @@
 //   residual:  y = y_in + gamma[n]·v   (in place: Y holds the residual on entry; gamma
 //                                     optional, 1 without it: LayerScale when present)
 // K must be a multiple of 4 (X and W rows are read as vec4); M and N are arbitrary.
+// X and Y may be row ranges of larger tensors: the product reads X from row x_row and
+// writes Y from row y_row, so that a layer can run over chunks of rows whose
+// intermediates fit one storage binding while its input and output stay whole.
 //
 // Bindings: 0 params, 1 x [M,K/4] vec4, 2 weight [N,K/4] vec4, 3 bias [N], 4 gamma [N],
 // 5 y [M,N] (rw). Unused bias / gamma bindings may be any buffer (never read).
@@ -24,6 +27,10 @@ struct Params {
     inner: u32,    // K, a multiple of 4
     cols: u32,     // N
     epilogue: u32, // EPILOGUE_* bits
+    x_row: u32,    // first row of X read
+    y_row: u32,    // first row of Y written
+    _pad0: u32,
+    _pad1: u32,
 }
 
 const EPILOGUE_BIAS: u32 = 1u;
@@ -55,7 +62,7 @@ fn store_output(row: u32, col: u32, v: f32) {
     if (has(EPILOGUE_GELU)) {
         out = gelu(out);
     }
-    let index = row * params.cols + col;
+    let index = (params.y_row + row) * params.cols + col;
     if (has(EPILOGUE_RESIDUAL)) {
         let scale = select(1.0, gamma[col], has(EPILOGUE_GAMMA));
         out = y[index] + scale * out;
@@ -156,10 +163,11 @@ fn matmul_registers(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
     let k4 = params.inner / 4u;
     let w = StripOffsets(quad_offsets(col, n, k4), quad_offsets(col + 4u, n, k4),
                          quad_offsets(col + 8u, n, k4), quad_offsets(col + 12u, n, k4));
-    let x0 = quad_offsets(row, m, k4); let x1 = quad_offsets(row + 4u, m, k4);
-    let x2 = quad_offsets(row + 8u, m, k4); let x3 = quad_offsets(row + 12u, m, k4);
-    let x4 = quad_offsets(row + 16u, m, k4); let x5 = quad_offsets(row + 20u, m, k4);
-    let x6 = quad_offsets(row + 24u, m, k4); let x7 = quad_offsets(row + 28u, m, k4);
+    let xs = vec4(params.x_row * k4);
+    let x0 = xs + quad_offsets(row, m, k4); let x1 = xs + quad_offsets(row + 4u, m, k4);
+    let x2 = xs + quad_offsets(row + 8u, m, k4); let x3 = xs + quad_offsets(row + 12u, m, k4);
+    let x4 = xs + quad_offsets(row + 16u, m, k4); let x5 = xs + quad_offsets(row + 20u, m, k4);
+    let x6 = xs + quad_offsets(row + 24u, m, k4); let x7 = xs + quad_offsets(row + 28u, m, k4);
     var s0: Strip; var s1: Strip; var s2: Strip; var s3: Strip;
     var s4: Strip; var s5: Strip; var s6: Strip; var s7: Strip;
     for (var k = 0u; k < k4; k++) {
@@ -198,14 +206,14 @@ const W_TILE: u32 = 256u; // TILE_K * TILE_QUADS
 var<workgroup> tiles: array<vec4<f32>, 512>;
 
 // Thread t stages the vec4 of tile row t/4 at K-quad t%4 of the TILE x TILE_K block at
-// (first, k0) of a [rows, K/4] matrix: its offset there (clamped) and whether it exists
-// (rows and K past the end stage zeros).
-fn stage_source(first: u32, rows: u32, k0: u32, t: u32) -> vec2<u32> {
+// (first, k0) of a [rows, K/4] matrix that starts at row `start` of its buffer: its
+// offset there (clamped) and whether it exists (rows and K past the end stage zeros).
+fn stage_source(start: u32, first: u32, rows: u32, k0: u32, t: u32) -> vec2<u32> {
     let k4 = params.inner / 4u;
     let row = first + t / 4u;
     let kq = k0 / 4u + t % 4u;
     let inside = row < rows && kq < k4;
-    return vec2(select(0u, row * k4 + kq, inside), u32(inside));
+    return vec2(select(0u, (start + row) * k4 + kq, inside), u32(inside));
 }
 
 // Scatters the 4 K values of thread t's staged vec4 into the tile at `base`.
@@ -227,9 +235,9 @@ fn matmul_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
     // acc[j][q] = Y[row0 + 4·lid.y + q, col0 + 4·lid.x + j]
     var acc = mat4x4<f32>();
     for (var k0 = 0u; k0 < params.inner; k0 += TILE_K) {
-        let from_x = stage_source(row0, params.rows, k0, t);
+        let from_x = stage_source(params.x_row, row0, params.rows, k0, t);
         stage(select(vec4<f32>(), x[from_x.x], from_x.y != 0u), 0u, t);
-        let from_w = stage_source(col0, params.cols, k0, t);
+        let from_w = stage_source(0u, col0, params.cols, k0, t);
         stage(select(vec4<f32>(), weight[from_w.x], from_w.y != 0u), W_TILE, t);
         workgroupBarrier();
         for (var k = 0u; k < TILE_K; k++) {

@@ -4,29 +4,34 @@
 // mean is large against the spread), then the centred variance (no E[x²] − E[x]²).
 //
 // layer_norm: y[r, :] = (x[r, :] − mean) / √(var + eps) · weight + bias over the last
-//   dimension (biased variance, eps from the params: 1e-6 encoder/trunk, 1e-5 head).
+//   dimension (biased variance, eps from the params: 1e-6 encoder/trunk, 1e-5 head),
+//   on rows x_row .. x_row + rows of x into rows y_row .. of y (row chunks of layers
+//   whose intermediates exceed a storage binding).
 //   Bindings: 0 norm_params, 1 x [rows, dim/4] vec4, 2 weight [dim/4] vec4,
 //   3 bias [dim/4] vec4, 4 y [rows, dim/4] vec4 (rw). dim is a multiple of 4.
 //   Dispatch: one thread per row, ceil(rows / 64) workgroups, folded.
 //
-// qk_norm_rope: in place on the qkv Linear output [tokens, 3, heads, head_dim] (q, k, v
-//   per token, DINOv2 order), for every token and head, on q and on k: the LayerNorm
-//   over head_dim with the q_norm / k_norm affine (when QK_NORM is set), then the 2D
+// head_norm_rope: in place on the q or the k Linear output [tokens, heads, head_dim], for
+//   every token and head: the LayerNorm over head_dim with the q_norm or k_norm affine
+//   (when QK_NORM is set), then the 2D
 //   RoPE (when QK_ROPE is set): head_dim splits in halves, the first rotated by the
 //   token's patch row + offset, the second by its column + offset; within a half of
 //   size h, element i < h/2 pairs with i + h/2 at frequency base^(−2i/h):
 //   (a, b) → (a cos θ − b sin θ, b cos θ + a sin θ). A token's patch is its index within
 //   its frame (tokens_per_frame) laid out row-major over grid_width columns.
-//   Bindings: 0 qk_params, 5 qkv [tokens·3·heads·head_dim] (rw), 6 q_weight, 7 q_bias,
-//   8 k_weight, 9 k_bias (each [head_dim]). With RoPE head_dim is a multiple of 4.
-//   Dispatch: one thread per (token, q|k, head): ceil(2·tokens·heads / 64) workgroups,
-//   folded.
+//   Bindings: 0 qk_params, 5 heads [tokens·heads·head_dim] (rw), 6 head_weight,
+//   7 head_bias (each [head_dim]). With RoPE head_dim is a multiple of 4.
+//   Dispatch: one thread per (token, head): ceil(tokens·heads / 64) workgroups, folded.
 
 struct NormParams {
     rows: u32,
     dim: u32,
     eps: f32,
-    _pad: u32,
+    x_row: u32,
+    y_row: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 struct QkParams {
@@ -53,11 +58,9 @@ const QK_ROPE: u32 = 2u;
 @group(0) @binding(2) var<storage, read> weight: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> bias: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read_write> y: array<vec4<f32>>;
-@group(0) @binding(5) var<storage, read_write> qkv: array<f32>;
-@group(0) @binding(6) var<storage, read> q_weight: array<f32>;
-@group(0) @binding(7) var<storage, read> q_bias: array<f32>;
-@group(0) @binding(8) var<storage, read> k_weight: array<f32>;
-@group(0) @binding(9) var<storage, read> k_bias: array<f32>;
+@group(0) @binding(5) var<storage, read_write> heads: array<f32>;
+@group(0) @binding(6) var<storage, read> head_weight: array<f32>;
+@group(0) @binding(7) var<storage, read> head_bias: array<f32>;
 
 fn sum4(v: vec4<f32>) -> f32 {
     return v.x + v.y + v.z + v.w;
@@ -71,7 +74,8 @@ fn layer_norm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_i
         return;
     }
     let quads = norm_params.dim / 4u;
-    let start = row * quads;
+    let start = (norm_params.x_row + row) * quads;
+    let out = (norm_params.y_row + row) * quads;
     let pivot = x[start].x;
     var sum = vec4<f32>();
     for (var i = 0u; i < quads; i++) {
@@ -85,54 +89,49 @@ fn layer_norm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_i
     }
     let inverse = inverseSqrt(sum4(squares) / f32(norm_params.dim) + norm_params.eps);
     for (var i = 0u; i < quads; i++) {
-        y[start + i] = (x[start + i] - mean) * inverse * weight[i] + bias[i];
+        y[out + i] = (x[start + i] - mean) * inverse * weight[i] + bias[i];
     }
 }
 
-// The value at `i` of the head vector at `start`, LayerNormed with (mean, inverse) and the
-// affine of q (which = 0) or k (which = 1) when QK_NORM is set.
-fn normalised(start: u32, i: u32, which: u32, mean: f32, inverse: f32) -> f32 {
-    let v = qkv[start + i];
+// The value at `i` of the head vector at `start`, LayerNormed with (mean, inverse) and
+// the affine when QK_NORM is set.
+fn normalised(start: u32, i: u32, mean: f32, inverse: f32) -> f32 {
+    let v = heads[start + i];
     if ((qk_params.flags & QK_NORM) == 0u) {
         return v;
     }
-    let w = select(q_weight[i], k_weight[i], which == 1u);
-    let b = select(q_bias[i], k_bias[i], which == 1u);
-    return (v - mean) * inverse * w + b;
+    return (v - mean) * inverse * head_weight[i] + head_bias[i];
 }
 
 @compute @workgroup_size(WORKGROUP)
-fn qk_norm_rope(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
-                @builtin(num_workgroups) groups: vec3<u32>) {
+fn head_norm_rope(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
+                  @builtin(num_workgroups) groups: vec3<u32>) {
     let i = thread_index(wid, lid, groups);
-    let heads = qk_params.heads;
     let d = qk_params.head_dim;
-    let token = i / (2u * heads);
+    let token = i / qk_params.heads;
     if (token >= qk_params.tokens) {
         return;
     }
-    let which = (i / heads) % 2u; // 0: q, 1: k
-    let head = i % heads;
-    let start = ((token * 3u + which) * heads + head) * d;
+    let start = i * d;
     var mean = 0.0;
     var inverse = 1.0;
     if ((qk_params.flags & QK_NORM) != 0u) {
-        let pivot = qkv[start];
+        let pivot = heads[start];
         var sum = 0.0;
         for (var c = 0u; c < d; c++) {
-            sum += qkv[start + c] - pivot;
+            sum += heads[start + c] - pivot;
         }
         mean = pivot + sum / f32(d);
         var squares = 0.0;
         for (var c = 0u; c < d; c++) {
-            let centred = qkv[start + c] - mean;
+            let centred = heads[start + c] - mean;
             squares = fma(centred, centred, squares);
         }
         inverse = inverseSqrt(squares / f32(d) + qk_params.eps);
     }
     if ((qk_params.flags & QK_ROPE) == 0u) {
         for (var c = 0u; c < d; c++) {
-            qkv[start + c] = normalised(start, c, which, mean, inverse);
+            heads[start + c] = normalised(start, c, mean, inverse);
         }
         return;
     }
@@ -150,10 +149,10 @@ fn qk_norm_rope(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
             let theta = position[part] * frequency;
             let cos_t = cos(theta);
             let sin_t = sin(theta);
-            let a = normalised(start, a_at, which, mean, inverse);
-            let b = normalised(start, b_at, which, mean, inverse);
-            qkv[start + a_at] = a * cos_t - b * sin_t;
-            qkv[start + b_at] = b * cos_t + a * sin_t;
+            let a = normalised(start, a_at, mean, inverse);
+            let b = normalised(start, b_at, mean, inverse);
+            heads[start + a_at] = a * cos_t - b * sin_t;
+            heads[start + b_at] = b * cos_t + a * sin_t;
         }
     }
 }

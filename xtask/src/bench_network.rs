@@ -6,6 +6,7 @@ use crate::{flag, size};
 use s2smvs::network::{stage_totals, NetworkGpu};
 use s2smvs::Gpu;
 use s2smvs_geometry::{rebase_to_first_view, Camera, DepthRange};
+use s2smvs_kernels::network::elementwise::Elementwise;
 use s2smvs_network::{init_weights, Config, Model};
 use s2smvs_scene::{render, SceneSpec};
 
@@ -41,6 +42,27 @@ fn flops(c: &Config, views: usize, h: usize, w: usize) -> Vec<(&'static str, f64
     ]
 }
 
+/// One forward's figures.
+struct Run {
+    views: usize,
+    total: f64,
+    stages: Vec<(String, f64)>,
+    flops: Vec<(&'static str, f64)>,
+    peak: u64,
+}
+
+impl Run {
+    fn stage(&self, name: &str) -> Option<f64> {
+        self.stages.iter().find(|(n, _)| n == name).map(|(_, s)| *s)
+    }
+
+    fn work(&self, name: &str) -> Option<f64> {
+        self.flops.iter().find(|(n, _)| *n == name).map(|(_, f)| *f)
+    }
+}
+
+const MIB: f64 = (1 << 20) as f64;
+
 pub fn run(args: &[String]) -> Result<(), String> {
     let config = match flag(args, "--config")?.unwrap_or("base") {
         "tiny" => Config::tiny(),
@@ -55,9 +77,16 @@ pub fn run(args: &[String]) -> Result<(), String> {
         .collect::<Result<_, _>>()?;
     let gpu = Gpu::new().map_err(|e| e.to_string())?;
     println!("adapter: {}", gpu.report);
+    // The adapter's own ceiling, measured in this process (the CPUs may be shared).
+    let peak =
+        Elementwise::new(&gpu).and_then(|e| e.fma_peak(&gpu, 1 << 16, 3)).map_err(|e| e.to_string())?;
+    println!("fma peak: {peak:.1} GFLOP/s");
     let model = Model::from_tensors(config.clone(), init_weights(&config, 1)).map_err(|e| e.to_string())?;
     let network = NetworkGpu::new(&gpu, &model).map_err(|e| e.to_string())?;
     drop(model);
+    let weights = gpu.memory().current;
+    println!("resident weights: {:.0} MiB", weights as f64 / MIB);
+    let mut runs = Vec::new();
     for v in views {
         let scene = render(&SceneSpec { views: v, width, height, seed: 1 });
         let mut images = Vec::new();
@@ -73,31 +102,65 @@ pub fn run(args: &[String]) -> Result<(), String> {
         let start = std::time::Instant::now();
         let maps =
             network.forward(&gpu, &images, &cameras, &range, true).map_err(|e| format!("{v} views: {e}"))?;
-        let total = start.elapsed().as_secs_f64();
-        let stages = stage_totals(&maps.stages);
+        let run = Run {
+            views: v,
+            total: start.elapsed().as_secs_f64(),
+            stages: stage_totals(&maps.stages),
+            flops: flops(&config, v, height as usize, width as usize),
+            peak: gpu.memory().peak,
+        };
+        drop(maps);
         println!(
-            "{v} views at {height}x{width}: {total:.2} s, peak GPU memory {:.0} MiB",
-            gpu.memory().peak as f64 / (1 << 20) as f64
+            "{v} views at {height}x{width}: {:.2} s, peak GPU memory {:.0} MiB",
+            run.total,
+            run.peak as f64 / MIB
         );
-        let counted = flops(&config, v, height as usize, width as usize);
-        for (name, seconds) in &stages {
-            let work = counted.iter().find(|(n, _)| n == name).map(|(_, f)| *f);
-            match work {
-                Some(f) => println!(
-                    "  {name:>14}: {seconds:8.3} s  {:8.1} GFLOP  {:6.1} GFLOP/s",
-                    f / 1e9,
-                    f / 1e9 / seconds
-                ),
-                None => println!("  {name:>14}: {seconds:8.3} s"),
-            }
-        }
-        let all: f64 = counted.iter().map(|(_, f)| f).sum();
-        println!(
-            "  {:>14}: {total:8.3} s  {:8.1} GFLOP  {:6.1} GFLOP/s",
-            "forward",
-            all / 1e9,
-            all / 1e9 / total
-        );
+        runs.push(run);
+        // After every run, so that a long series stopped early still leaves its table.
+        print_tables(&runs, weights, peak);
     }
     Ok(())
+}
+
+/// Seconds and GFLOP/s per stage (GFLOP by the architecture's count; stages without
+/// arithmetic to speak of show only seconds), peak memory, and the memory above the
+/// resident weights per view: constant across rows when memory grows linearly.
+fn print_tables(runs: &[Run], weights: u64, fma_peak: f64) {
+    let Some(first) = runs.first() else { return };
+    let names: Vec<&str> = first.stages.iter().map(|(n, _)| n.as_str()).collect();
+    let header = |unit: &str| {
+        let stages: String = names.iter().map(|n| format!(" {n:>12}")).collect();
+        format!("{:>5} {:>9}{stages}  ({unit})", "views", "total")
+    };
+    println!("\nseconds per stage");
+    println!("{}  {:>9} {:>9}", header("s"), "peak MiB", "MiB/view");
+    for r in runs {
+        let stages: String = names
+            .iter()
+            .map(|n| r.stage(n).map_or(format!(" {:>12}", "-"), |s| format!(" {s:>12.3}")))
+            .collect();
+        let above = r.peak.saturating_sub(weights) as f64 / MIB;
+        println!(
+            "{:>5} {:>9.2}{stages}  {:>9.0} {:>9.1}",
+            r.views,
+            r.total,
+            r.peak as f64 / MIB,
+            above / r.views as f64
+        );
+    }
+    println!("\nGFLOP/s per stage (fma peak {fma_peak:.1} GFLOP/s)");
+    println!("{}", header("GFLOP/s"));
+    for r in runs {
+        let rate = |n: &str| match (r.work(n), r.stage(n)) {
+            (Some(f), Some(s)) => format!(" {:>12.1}", f / 1e9 / s),
+            _ => format!(" {:>12}", "-"),
+        };
+        let stages: String = names.iter().map(|n| rate(n)).collect();
+        let all: f64 = r.flops.iter().map(|(_, f)| f).sum();
+        println!("{:>5} {:>9.1}{stages}", r.views, all / 1e9 / r.total);
+    }
+    println!(
+        "\npeak MiB includes {:.0} MiB of resident weights; MiB/view is the rest divided by the views",
+        weights as f64 / MIB
+    );
 }

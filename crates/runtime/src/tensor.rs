@@ -61,8 +61,13 @@ const STORAGE: wgpu::BufferUsages =
     wgpu::BufferUsages::STORAGE.union(wgpu::BufferUsages::COPY_SRC).union(wgpu::BufferUsages::COPY_DST);
 
 impl Gpu {
+    /// The most bytes one tensor may hold: what one storage binding and one buffer allow.
+    pub fn binding_limit(&self) -> u64 {
+        self.report.max_storage_binding.min(self.report.max_buffer_size)
+    }
+
     fn check_size(&self, name: &str, bytes: u64) -> Result<(), GpuError> {
-        let limit = self.report.max_storage_binding.min(self.report.max_buffer_size);
+        let limit = self.binding_limit();
         if bytes > limit {
             return Err(GpuError::TensorTooLarge { name: name.to_string(), bytes, limit });
         }
@@ -136,8 +141,7 @@ impl Gpu {
 
     /// How many items of `item_bytes` fit in one binding.
     pub fn items_per_binding(&self, item_bytes: u64) -> usize {
-        let limit = self.report.max_storage_binding.min(self.report.max_buffer_size);
-        (limit / item_bytes.max(1)) as usize
+        (self.binding_limit() / item_bytes.max(1)) as usize
     }
 
     /// A uniform buffer holding `value` (not counted: a few bytes each).

@@ -9,15 +9,17 @@
 //! → global cost volume → per-view volumes `[V, T, 2h, 2w]` → `cost_embed` → cost merge;
 //! trunk (K steps `[V, N, 2C]`) → DPT head `[V, 5, H, W]` → per-pixel outputs.
 //!
-//! **Waiting on a kernel.** Fused attention (`s2smvs_kernels::network::attention`) is
-//! still empty in this tree, so [`Block::forward`] stops after its q/k path (norm1,
-//! qkv, per-head q/k LayerNorm, 2D RoPE) and returns [`EngineError::Input`] naming the
-//! kernel; the call that goes there, and the rest of the block (`proj` with the
-//! LayerScale residual epilogue, then [`Block::mlp_residual`]), are written out beside
-//! it. Everything else runs and is tested stage by stage against the CPU reference
-//! (`crates/s2smvs/tests/network_forward.rs`): the encoder's embedding, the matcher, the
-//! cost volumes, `cost_embed`, the ray map, `ray_embed`, both merges, the blocks' q/k
-//! path and MLP half, the DPT head with its LayerNorm, and the output activations.
+//! **Storage-binding limits.** Every tensor must fit one storage binding (128 MiB on
+//! lavapipe); memory grows linearly with the views (no `(V·N)²` buffer: attention never
+//! stores its scores). Where a whole activation would not fit, the layer runs over
+//! chunks ([`chunks`]): per-token layers over chunks of rows whose intermediates fit
+//! (the MLP's hidden `[V·N, 4C]`, the merges' concatenation `[V·N, 2C]`), reading and
+//! writing row ranges of their whole input and output; attention over q, k and v kept
+//! as three tensors (the fused qkv `[V·N, 3C]` does not fit at 16 base-size views, each
+//! third does); the per-view convolution stages (matcher, head) over chunks of views,
+//! one submission each so that a chunk's activations are freed once it has run. What
+//! still does not fit (a whole per-view input, or one view's largest activation) is
+//! refused by name with [`GpuError::TensorTooLarge`].
 
 use crate::EngineError;
 use s2smvs_geometry::{
@@ -31,8 +33,8 @@ use s2smvs_kernels::network::convolution::{
 };
 use s2smvs_kernels::network::elementwise::{Elementwise, OutputMaps};
 use s2smvs_kernels::network::layout::{Layout, Strides, TokenShape};
-use s2smvs_kernels::network::matmul::{Epilogue, Matmul, MatmulShape};
-use s2smvs_kernels::network::normalization::{NormAffine, Normalization, QkvShape, Rope};
+use s2smvs_kernels::network::matmul::{Epilogue, Matmul, MatmulShape, RowOffsets};
+use s2smvs_kernels::network::normalization::{HeadShape, NormAffine, Normalization, Rope};
 use s2smvs_kernels::network::pooling::Pooling;
 use s2smvs_kernels::network::resample::Resample;
 use s2smvs_kernels::ray_map::{upload_cameras, RayMap, RayMapParams};
@@ -43,6 +45,7 @@ use s2smvs_network::{
     ROPE_OFFSET,
 };
 use s2smvs_runtime::{Gpu, GpuError, PagedTensor, Schedule, StageTiming, Tensor};
+use std::ops::Range;
 
 use s2smvs_runtime::wgpu;
 
@@ -76,6 +79,31 @@ impl Maps {
 
     pub fn count(&self) -> u64 {
         self.batch as u64 * self.channels as u64 * self.height as u64 * self.width as u64
+    }
+
+    fn view_elements(&self) -> u32 {
+        self.channels * self.height * self.width
+    }
+
+    /// A copy of views `views`: the input of one chunk of a per-view stage.
+    fn views(
+        &self,
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        views: Range<u32>,
+    ) -> Result<Maps, GpuError> {
+        let n = views.end - views.start;
+        let part = Maps::zeros(gpu, "views of a chunk", n, self.channels, self.height, self.width)?;
+        let per_view = self.view_elements();
+        k.layout.copy(gpu, pass, &self.tensor, views.start * per_view, &part.tensor, 0, n * per_view);
+        Ok(part)
+    }
+
+    /// Writes `part` (the output of a chunk of views from `first`) into these maps.
+    fn set_views(&self, gpu: &Gpu, k: &Kernels, pass: &mut Pass<'_>, first: u32, part: &Maps) {
+        let per_view = self.view_elements();
+        k.layout.copy(gpu, pass, &part.tensor, 0, &self.tensor, first * per_view, part.batch * per_view);
     }
 }
 
@@ -149,6 +177,26 @@ fn shape_error(kernel: &str, e: impl std::fmt::Display) -> EngineError {
     EngineError::Input(format!("{kernel}: {e}"))
 }
 
+/// Consecutive ranges of `items` (views or token rows), each as long as fits one storage
+/// binding for a tensor of `item_bytes` per item: the chunks of a layer whose
+/// intermediate `name` would not fit whole. Refuses `name` when one item alone does not.
+pub fn chunks(gpu: &Gpu, name: &str, items: u32, item_bytes: u64) -> Result<Vec<Range<u32>>, GpuError> {
+    let per_chunk = gpu.items_per_binding(item_bytes).min(items.max(1) as usize) as u32;
+    if per_chunk == 0 {
+        return Err(GpuError::TensorTooLarge {
+            name: name.to_string(),
+            bytes: item_bytes,
+            limit: gpu.binding_limit(),
+        });
+    }
+    Ok((0..items).step_by(per_chunk as usize).map(|first| first..(first + per_chunk).min(items)).collect())
+}
+
+/// Rows of the longest chunk (the first): what chunk-sized tensors are allocated for.
+fn longest(chunks: &[Range<u32>]) -> u64 {
+    chunks.first().map_or(0, |r| (r.end - r.start) as u64)
+}
+
 // ---------------------------------------------------------------------------------------
 // Blocks.
 
@@ -158,8 +206,6 @@ pub struct Conv {
     pub bias: Option<Tensor>,
     pub stride: u32,
     pub padding: u32,
-    /// Kept until the packing pass has run (the packing reads it).
-    _source: Tensor,
 }
 
 impl Conv {
@@ -171,10 +217,12 @@ impl Conv {
         c: &host::Conv2d,
     ) -> Result<Conv, GpuError> {
         let [cout, cin, kh, _]: [usize; 4] = c.weight.dims();
+        // The raw weights are dropped once the packing is recorded: the pass keeps their
+        // buffer alive until it has run, and only the packed copy stays resident.
         let source = upload(gpu, name, &c.weight)?;
         let weights = k.conv.pack_conv2d(gpu, pass, &source, cout as u32, cin as u32, kh as u32)?;
         let bias = c.bias.as_ref().map(|b| upload(gpu, &format!("{name}.bias"), b)).transpose()?;
-        Ok(Conv { weights, bias, stride: c.stride as u32, padding: c.padding as u32, _source: source })
+        Ok(Conv { weights, bias, stride: c.stride as u32, padding: c.padding as u32 })
     }
 
     pub fn out_size(&self, h: u32, w: u32) -> (u32, u32) {
@@ -245,7 +293,6 @@ pub struct ConvTranspose {
     pub weights: PackedWeights,
     pub bias: Option<Tensor>,
     pub stride: u32,
-    _source: Tensor,
 }
 
 impl ConvTranspose {
@@ -257,10 +304,11 @@ impl ConvTranspose {
         c: &host::ConvTranspose2d,
     ) -> Result<ConvTranspose, GpuError> {
         let [cin, cout, kh, _]: [usize; 4] = c.weight.dims();
+        // As Conv::new: only the packed weights stay resident.
         let source = upload(gpu, name, &c.weight)?;
         let weights = k.conv.pack_conv_transpose2d(gpu, pass, &source, cin as u32, cout as u32, kh as u32)?;
         let bias = c.bias.as_ref().map(|b| upload(gpu, &format!("{name}.bias"), b)).transpose()?;
-        Ok(ConvTranspose { weights, bias, stride: c.stride as u32, _source: source })
+        Ok(ConvTranspose { weights, bias, stride: c.stride as u32 })
     }
 
     pub fn forward(&self, gpu: &Gpu, k: &Kernels, pass: &mut Pass<'_>, x: &Maps) -> Result<Maps, GpuError> {
@@ -296,12 +344,49 @@ pub struct Linear {
 
 impl Linear {
     pub fn new(gpu: &Gpu, name: &str, l: &host::Linear) -> Result<Linear, GpuError> {
+        Self::part(gpu, name, l, 0, 1)
+    }
+
+    /// Output rows `part` of `parts` equal parts of `l`: the q, k or v of a fused qkv.
+    pub fn part(
+        gpu: &Gpu,
+        name: &str,
+        l: &host::Linear,
+        part: usize,
+        parts: usize,
+    ) -> Result<Linear, GpuError> {
+        let (outputs, inputs) = (l.out_features() / parts, l.in_features());
+        let rows = part * outputs..(part + 1) * outputs;
         Ok(Linear {
-            weight: upload(gpu, name, &l.weight)?,
-            bias: l.bias.as_ref().map(|b| upload(gpu, &format!("{name}.bias"), b)).transpose()?,
-            in_features: l.in_features() as u32,
-            out_features: l.out_features() as u32,
+            weight: gpu.upload(name, &l.weight.data[rows.start * inputs..rows.end * inputs])?,
+            bias: l
+                .bias
+                .as_ref()
+                .map(|b| gpu.upload(&format!("{name}.bias"), &b.data[rows.clone()]))
+                .transpose()?,
+            in_features: inputs as u32,
+            out_features: outputs as u32,
         })
+    }
+
+    /// `y[offsets.y ..] = epilogue(x[offsets.x ..] Wᵀ + b)` over `rows` rows of existing
+    /// tensors.
+    #[allow(clippy::too_many_arguments)]
+    pub fn encode(
+        &self,
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        rows: u32,
+        offsets: RowOffsets,
+        x: &Tensor,
+        epilogue: Epilogue<'_>,
+        y: &Tensor,
+    ) -> Result<(), EngineError> {
+        let shape = MatmulShape { rows, inner: self.in_features, cols: self.out_features };
+        k.matmul
+            .encode_at(gpu, pass, shape, offsets, x, &self.weight, self.bias.as_ref(), epilogue, y)
+            .map_err(|e| shape_error("linear", e))
     }
 
     /// `epilogue(x Wᵀ + b)` into a new tensor (`Store` or `Gelu`).
@@ -315,10 +400,7 @@ impl Linear {
     ) -> Result<Tokens, EngineError> {
         assert_eq!(x.shape.channels, self.in_features, "linear input width");
         let y = Tokens::zeros(gpu, "linear out", x.shape.batch, x.shape.tokens, self.out_features)?;
-        let shape = MatmulShape { rows: x.rows(), inner: self.in_features, cols: self.out_features };
-        k.matmul
-            .encode(gpu, pass, shape, &x.tensor, &self.weight, self.bias.as_ref(), epilogue, &y.tensor)
-            .map_err(|e| shape_error("linear", e))?;
+        self.encode(gpu, k, pass, x.rows(), RowOffsets::default(), &x.tensor, epilogue, &y.tensor)?;
         Ok(y)
     }
 }
@@ -337,18 +419,8 @@ impl Mlp {
         })
     }
 
-    pub fn forward(
-        &self,
-        gpu: &Gpu,
-        k: &Kernels,
-        pass: &mut Pass<'_>,
-        x: &Tokens,
-    ) -> Result<Tokens, EngineError> {
-        let hidden = self.fc1.forward(gpu, k, pass, x, Epilogue::Gelu)?;
-        self.fc2.forward(gpu, k, pass, &hidden, Epilogue::Store)
-    }
-
-    /// The ray and cost merges: `t = mlp(concat(t, other))`.
+    /// The ray and cost merges: `t = mlp(concat(t, other))`, a chunk of rows at a time:
+    /// the concatenation `[V·N, 2C]` exceeds a binding at 16 base-size views.
     pub fn merge(
         &self,
         gpu: &Gpu,
@@ -358,9 +430,23 @@ impl Mlp {
         other: &Tokens,
     ) -> Result<Tokens, EngineError> {
         let (a, b) = (t.shape, other.shape);
-        let both = Tokens::zeros(gpu, "merge input", a.batch, a.tokens, a.channels + b.channels)?;
-        k.layout.concat_channels(gpu, pass, &t.tensor, a, &other.tensor, b, &both.tensor);
-        self.forward(gpu, k, pass, &both)
+        assert!(a.batch == b.batch && a.tokens == b.tokens, "merge: {a:?} vs {b:?}");
+        let width = a.channels + b.channels;
+        let hidden = self.fc1.out_features;
+        let out = Tokens::zeros(gpu, "merge out", a.batch, a.tokens, self.fc2.out_features)?;
+        let ranges = chunks(gpu, "merge input", t.rows(), 4 * width.max(hidden) as u64)?;
+        let rows = longest(&ranges);
+        let both = gpu.zeros("merge input rows", 4 * rows * width as u64)?;
+        let h = gpu.zeros("merge hidden rows", 4 * rows * hidden as u64)?;
+        for r in ranges {
+            let n = r.end - r.start;
+            let first = r.start;
+            k.layout.concat_channels(gpu, pass, &t.tensor, a.channels, &other.tensor, b.channels, r, &both);
+            self.fc1.encode(gpu, k, pass, n, RowOffsets::default(), &both, Epilogue::Gelu, &h)?;
+            let into = RowOffsets { x: 0, y: first };
+            self.fc2.encode(gpu, k, pass, n, into, &h, Epilogue::Store, &out.tensor)?;
+        }
+        Ok(out)
     }
 }
 
@@ -384,6 +470,24 @@ impl LayerNorm {
         NormAffine { weight: &self.weight, bias: &self.bias, eps: self.eps }
     }
 
+    /// `y[offsets.y ..] = LayerNorm(x[offsets.x ..])` over `rows` rows of `dim`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn encode(
+        &self,
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        rows: u32,
+        dim: u32,
+        offsets: RowOffsets,
+        x: &Tensor,
+        y: &Tensor,
+    ) -> Result<(), EngineError> {
+        k.norm
+            .layer_norm_at(gpu, pass, rows, dim, offsets, self.affine(), x, y)
+            .map_err(|e| shape_error("layer_norm", e))
+    }
+
     pub fn forward(
         &self,
         gpu: &Gpu,
@@ -393,17 +497,18 @@ impl LayerNorm {
     ) -> Result<Tokens, EngineError> {
         let s = x.shape;
         let y = Tokens::zeros(gpu, "layer norm out", s.batch, s.tokens, s.channels)?;
-        k.norm
-            .layer_norm(gpu, pass, x.rows(), s.channels, self.affine(), &x.tensor, &y.tensor)
-            .map_err(|e| shape_error("layer_norm", e))?;
+        self.encode(gpu, k, pass, x.rows(), s.channels, RowOffsets::default(), &x.tensor, &y.tensor)?;
         Ok(y)
     }
 }
 
-/// Multi-head self-attention: fused `qkv` (rows q, k, v), optional per-head q/k
-/// LayerNorm, optional 2D RoPE, attention, `proj`.
+/// Multi-head self-attention: the fused `qkv` Linear split at upload into `q`, `k`, `v`
+/// (three outputs that each fit a binding where the fused one may not), optional
+/// per-head q/k LayerNorm, optional 2D RoPE, attention, `proj`.
 pub struct Attention {
-    pub qkv: Linear,
+    pub q: Linear,
+    pub k: Linear,
+    pub v: Linear,
     pub q_norm: Option<LayerNorm>,
     pub k_norm: Option<LayerNorm>,
     pub proj: Linear,
@@ -415,8 +520,11 @@ impl Attention {
         let norm = |n: &Option<host::LayerNorm>, what: &str| {
             n.as_ref().map(|n| LayerNorm::new(gpu, &format!("{name}.{what}"), n)).transpose()
         };
+        let part = |i: usize, what: &str| Linear::part(gpu, &format!("{name}.qkv ({what})"), &a.qkv, i, 3);
         Ok(Attention {
-            qkv: Linear::new(gpu, &format!("{name}.qkv"), &a.qkv)?,
+            q: part(0, "q")?,
+            k: part(1, "k")?,
+            v: part(2, "v")?,
             q_norm: norm(&a.q_norm, "q_norm")?,
             k_norm: norm(&a.k_norm, "k_norm")?,
             proj: Linear::new(gpu, &format!("{name}.proj"), &a.proj)?,
@@ -424,9 +532,9 @@ impl Attention {
         })
     }
 
-    /// `qkv(x)` `[tokens, 3, heads, head_dim]` with the per-head q/k LayerNorm and, for a
-    /// frame block, 2D RoPE (patch grid `(h, w)`, positions row + 1 and column + 1)
-    /// applied in place: the attention kernel's input.
+    /// `[q, k, v]` of `x`, each `[tokens, heads, head_dim]`, q and k with their per-head
+    /// LayerNorm and, for a frame block, 2D RoPE (patch grid `(h, w)`, positions row + 1
+    /// and column + 1) applied in place: the attention kernel's inputs.
     pub fn qkv_normed(
         &self,
         gpu: &Gpu,
@@ -434,24 +542,24 @@ impl Attention {
         pass: &mut Pass<'_>,
         x: &Tokens,
         rope: Option<(u32, u32)>,
-    ) -> Result<Tokens, EngineError> {
-        let qkv = self.qkv.forward(gpu, k, pass, x, Epilogue::Store)?;
+    ) -> Result<[Tokens; 3], EngineError> {
+        let query = self.q.forward(gpu, k, pass, x, Epilogue::Store)?;
+        let key = self.k.forward(gpu, k, pass, x, Epilogue::Store)?;
+        let value = self.v.forward(gpu, k, pass, x, Epilogue::Store)?;
         let c = x.shape.channels;
-        let shape = QkvShape { tokens: x.rows(), heads: self.heads, head_dim: c / self.heads };
-        let norms = match (&self.q_norm, &self.k_norm) {
-            (Some(q), Some(kn)) => Some((q.affine(), kn.affine())),
-            _ => None,
-        };
+        let shape = HeadShape { tokens: x.rows(), heads: self.heads, head_dim: c / self.heads };
         let rope = rope.map(|(h, w)| Rope {
             tokens_per_frame: h * w,
             grid_width: w,
             offset: ROPE_OFFSET as f32,
             base: ROPE_BASE as f32,
         });
-        k.norm
-            .qk_norm_rope(gpu, pass, shape, norms, rope, &qkv.tensor)
-            .map_err(|e| shape_error("qk_norm_rope", e))?;
-        Ok(qkv)
+        for (t, norm) in [(&query, &self.q_norm), (&key, &self.k_norm)] {
+            k.norm
+                .head_norm_rope(gpu, pass, shape, norm.as_ref().map(LayerNorm::affine), rope, &t.tensor)
+                .map_err(|e| shape_error("head_norm_rope", e))?;
+        }
+        Ok([query, key, value])
     }
 }
 
@@ -478,7 +586,10 @@ impl Block {
         })
     }
 
-    /// `x += ls2·mlp(norm2 x)` in place (the block's second half).
+    /// `x += ls2·mlp(norm2 x)` in place (the block's second half), a chunk of rows at a
+    /// time: the hidden activation `[rows, 4C]` exceeds a binding from 8 base-size views.
+    /// Each chunk is normalised from its rows of `x`, goes through fc1 (GELU) into a
+    /// chunk-sized hidden tensor, and fc2 adds it back into the same rows.
     pub fn mlp_residual(
         &self,
         gpu: &Gpu,
@@ -486,22 +597,22 @@ impl Block {
         pass: &mut Pass<'_>,
         x: &Tokens,
     ) -> Result<(), EngineError> {
-        let h = self.norm2.forward(gpu, k, pass, x)?;
-        let hidden = self.mlp.fc1.forward(gpu, k, pass, &h, Epilogue::Gelu)?;
-        let fc2 = &self.mlp.fc2;
-        let shape = MatmulShape { rows: x.rows(), inner: fc2.in_features, cols: fc2.out_features };
-        k.matmul
-            .encode(
-                gpu,
-                pass,
-                shape,
-                &hidden.tensor,
-                &fc2.weight,
-                fc2.bias.as_ref(),
-                Epilogue::Residual { gamma: Some(&self.ls2) },
-                &x.tensor,
-            )
-            .map_err(|e| shape_error("mlp fc2", e))
+        let c = x.shape.channels;
+        let (fc1, fc2) = (&self.mlp.fc1, &self.mlp.fc2);
+        let ranges = chunks(gpu, "mlp hidden", x.rows(), 4 * fc1.out_features as u64)?;
+        let rows = longest(&ranges);
+        let normed = gpu.zeros("mlp normed rows", 4 * rows * c as u64)?;
+        let hidden = gpu.zeros("mlp hidden rows", 4 * rows * fc1.out_features as u64)?;
+        let residual = Epilogue::Residual { gamma: Some(&self.ls2) };
+        for r in ranges {
+            let n = r.end - r.start;
+            let from = RowOffsets { x: r.start, y: 0 };
+            self.norm2.encode(gpu, k, pass, n, c, from, &x.tensor, &normed)?;
+            fc1.encode(gpu, k, pass, n, RowOffsets::default(), &normed, Epilogue::Gelu, &hidden)?;
+            let into = RowOffsets { x: 0, y: r.start };
+            fc2.encode(gpu, k, pass, n, into, &hidden, residual, &x.tensor)?;
+        }
+        Ok(())
     }
 
     /// The whole block on `x` (left unchanged) as a new tensor: attention within
@@ -518,31 +629,18 @@ impl Block {
     ) -> Result<Tokens, EngineError> {
         let s = x.shape;
         let out = Tokens::zeros(gpu, "block out", s.batch, s.tokens, s.channels)?;
-        let n = s.count() as u32;
-        let dense = Strides::dense(1, n, 0);
-        k.layout.strided_copy(gpu, pass, [1, 1, n], &x.tensor, dense, None, &out.tensor, dense);
+        k.layout.copy(gpu, pass, &x.tensor, 0, &out.tensor, 0, s.count() as u32);
         let h = self.norm1.forward(gpu, k, pass, &out)?;
-        let qkv = self.attn.qkv_normed(gpu, k, pass, &h, rope)?;
+        let [q, key, value] = self.attn.qkv_normed(gpu, k, pass, &h, rope)?;
         let attended = Tokens::zeros(gpu, "attention out", s.batch, s.tokens, s.channels)?;
         let rows = s.batch * s.tokens;
         let shape = AttentionShape { batches: groups, tokens: rows / groups, heads: self.attn.heads };
         k.attention
-            .encode(gpu, pass, shape, &qkv.tensor, &attended.tensor)
+            .encode(gpu, pass, shape, &q.tensor, &key.tensor, &value.tensor, &attended.tensor)
             .map_err(|e| shape_error("attention", e))?;
-        let proj = &self.attn.proj;
-        let shape = MatmulShape { rows, inner: proj.in_features, cols: proj.out_features };
-        k.matmul
-            .encode(
-                gpu,
-                pass,
-                shape,
-                &attended.tensor,
-                &proj.weight,
-                proj.bias.as_ref(),
-                Epilogue::Residual { gamma: Some(&self.ls1) },
-                &out.tensor,
-            )
-            .map_err(|e| shape_error("attention proj", e))?;
+        let residual = Epilogue::Residual { gamma: Some(&self.ls1) };
+        let whole = RowOffsets::default();
+        self.attn.proj.encode(gpu, k, pass, rows, whole, &attended.tensor, residual, &out.tensor)?;
         self.mlp_residual(gpu, k, pass, &out)?;
         Ok(out)
     }
@@ -614,24 +712,29 @@ impl Encoder {
         Ok(out)
     }
 
-    /// Embedding, blocks (attention within each view), final norm, cls dropped: `[V, N, C]`.
-    pub fn forward(
+    /// After the blocks (attention within each view): the final norm, cls dropped:
+    /// `[V, N, C]`.
+    pub fn finish(
         &self,
         gpu: &Gpu,
         k: &Kernels,
         pass: &mut Pass<'_>,
-        images: &Maps,
+        x: &Tokens,
     ) -> Result<Tokens, EngineError> {
-        let mut x = self.embed(gpu, k, pass, images)?;
-        for b in &self.blocks {
-            x = b.forward(gpu, k, pass, &x, images.batch, None)?;
-        }
-        let x = self.norm.forward(gpu, k, pass, &x)?;
+        let x = self.norm.forward(gpu, k, pass, x)?;
         let s = x.shape;
         let out = Tokens::zeros(gpu, "encoder tokens", s.batch, s.tokens - 1, s.channels)?;
         k.layout.drop_cls(gpu, pass, &x.tensor, out.shape, &out.tensor);
         Ok(out)
     }
+}
+
+/// One trunk step's outputs, `[V, N, C]` each: the frame block's and the global block's
+/// (which feeds the next step). The head reads their channel concatenation `[V, N, 2C]`
+/// a chunk of views at a time; whole it exceeds a binding at 16 base-size views.
+pub struct Step {
+    pub frame: Tokens,
+    pub global: Tokens,
 }
 
 /// The looped trunk (MODEL.md §5.4): one frame block and one global block shared
@@ -651,38 +754,19 @@ impl Trunk {
         })
     }
 
-    /// Each step's `concat(frame out, global out)` `[V, N, 2C]`; the global block's
-    /// output feeds the next step.
-    pub fn forward(
+    /// One step on `x` (the cost tokens, or the previous step's global output).
+    pub fn step(
         &self,
         gpu: &Gpu,
         k: &Kernels,
         pass: &mut Pass<'_>,
-        tokens: &Tokens,
+        x: &Tokens,
         grid: (u32, u32),
-    ) -> Result<Vec<Tokens>, EngineError> {
-        let s = tokens.shape;
-        let mut steps = Vec::with_capacity(self.steps);
-        let mut owned: Option<Tokens> = None;
-        for _ in 0..self.steps {
-            let x = owned.as_ref().unwrap_or(tokens);
-            let frame = self.frame.forward(gpu, k, pass, x, s.batch, Some(grid))?;
-            // The global block sees all V·N tokens as one sequence: same memory.
-            let global = self.global.forward(gpu, k, pass, &frame, 1, None)?;
-            let both = Tokens::zeros(gpu, "trunk step", s.batch, s.tokens, 2 * s.channels)?;
-            k.layout.concat_channels(
-                gpu,
-                pass,
-                &frame.tensor,
-                frame.shape,
-                &global.tensor,
-                global.shape,
-                &both.tensor,
-            );
-            steps.push(both);
-            owned = Some(global);
-        }
-        Ok(steps)
+    ) -> Result<Step, EngineError> {
+        let frame = self.frame.forward(gpu, k, pass, x, x.shape.batch, Some(grid))?;
+        // The global block sees all V·N tokens as one sequence: same memory.
+        let global = self.global.forward(gpu, k, pass, &frame, 1, None)?;
+        Ok(Step { frame, global })
     }
 }
 
@@ -714,6 +798,20 @@ impl Matcher {
         Ok(Matcher { conv1: Conv::new(gpu, k, pass, "matcher.conv1", &m.conv1)?, layer1 })
     }
 
+    /// Elements of one view's largest activation for `height x width` images (what bounds
+    /// the views per chunk): the input or the stem's output at half resolution.
+    fn view_elements(&self, height: u32, width: u32) -> u64 {
+        let (h, w) = self.conv1.out_size(height, width);
+        (3 * height as u64 * width as u64).max(self.conv1.weights.out_channels as u64 * h as u64 * w as u64)
+    }
+
+    /// The features' `(height, width)` for `height x width` images: the stem, then the
+    /// 3x3 stride-2 max pool (layer1 keeps the size).
+    pub fn out_size(&self, height: u32, width: u32) -> (u32, u32) {
+        let (h, w) = self.conv1.out_size(height, width);
+        (conv_output_size(h, 3, 2, 1), conv_output_size(w, 3, 2, 1))
+    }
+
     /// Normalised images `[V, 3, H, W]` → features `[V, 64, H/4, W/4]` (not yet L2-normalised).
     pub fn forward(
         &self,
@@ -723,7 +821,7 @@ impl Matcher {
         images: &Maps,
     ) -> Result<Maps, GpuError> {
         let stem = self.conv1.forward(gpu, k, pass, images, false, true, None)?;
-        let (h, w) = (conv_output_size(stem.height, 3, 2, 1), conv_output_size(stem.width, 3, 2, 1));
+        let (h, w) = self.out_size(images.height, images.width);
         let mut x = Maps::zeros(gpu, "matcher pooled", stem.batch, stem.channels, h, w)?;
         k.pool.max_pool2d(gpu, pass, &stem.tensor, stem.shape(), stem.channels, 3, 2, 1, &x.tensor);
         for b in &self.layer1 {
@@ -902,14 +1000,65 @@ impl Head {
         })
     }
 
-    /// The head on the trunk's step outputs (all K; it picks `steps`): `[V, 5, H, W]`.
+    /// Elements of one view's largest activation in the head for `height x width` images
+    /// (patch grid `grid`): what bounds the views per chunk.
+    fn view_elements(&self, grid: (u32, u32), height: u32, width: u32) -> u64 {
+        let area = |(h, w): (u32, u32)| h as u64 * w as u64;
+        let widest = |c: &Conv| c.weights.in_channels.max(c.weights.out_channels) as u64;
+        let quarter = (height / HEAD_SHUFFLE as u32, width / HEAD_SHUFFLE as u32);
+        let mut largest = (HEAD_OUT_CHANNELS as u64 * area((height, width)))
+            .max(self.proj.weights.out_channels as u64 * area(quarter));
+        let mut sizes = Vec::with_capacity(4);
+        for i in 0..4 {
+            // The normed tokens and their image, the projection, and (after the resize) the
+            // level's layer_rn, its input being the resize's output.
+            largest = largest.max(widest(&self.projects[i]) * area(grid));
+            let size = match &self.resize_layers[i] {
+                Resize::Up(t) => (grid.0 * t.stride, grid.1 * t.stride),
+                Resize::Identity => grid,
+                Resize::Down(c) => c.out_size(grid.0, grid.1),
+            };
+            largest = largest.max(widest(&self.layer_rn[i]) * area(size));
+            sizes.push(size);
+        }
+        // Refinenet i works at level i's size and resizes to level i − 1's (refinenet 1 to
+        // a quarter of the image) before its out_conv.
+        for (i, r) in self.refinenets.iter().enumerate() {
+            let target = if i == 0 { quarter } else { sizes[i - 1] };
+            largest = largest.max(widest(&r.out_conv) * area(sizes[i]).max(area(target)));
+        }
+        largest
+    }
+
+    /// The head's LayerNorm on views `views` of a step's `concat(frame, global)`:
+    /// `[views, N, 2C]`, one level's input for a chunk of views.
+    fn normed_views(
+        &self,
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        step: &Step,
+        views: Range<u32>,
+    ) -> Result<Tokens, EngineError> {
+        let (f, g) = (step.frame.shape, step.global.shape);
+        let rows = views.start * f.tokens..views.end * f.tokens;
+        let both =
+            Tokens::zeros(gpu, "head input", views.end - views.start, f.tokens, f.channels + g.channels)?;
+        let (frame, global) = (&step.frame.tensor, &step.global.tensor);
+        k.layout.concat_channels(gpu, pass, frame, f.channels, global, g.channels, rows, &both.tensor);
+        self.norm.forward(gpu, k, pass, &both)
+    }
+
+    /// The head on views `views` of the trunk's steps (all K; it picks `steps`):
+    /// `[views, 5, H, W]`.
     #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
         gpu: &Gpu,
         k: &Kernels,
         pass: &mut Pass<'_>,
-        steps: &[Tokens],
+        steps: &[Step],
+        views: Range<u32>,
         grid: (u32, u32),
         height: u32,
         width: u32,
@@ -917,7 +1066,7 @@ impl Head {
         let normed = self
             .steps
             .iter()
-            .map(|&i| self.norm.forward(gpu, k, pass, &steps[i - 1]))
+            .map(|&i| self.normed_views(gpu, k, pass, &steps[i - 1], views.clone()))
             .collect::<Result<Vec<_>, _>>()?;
         let normed = [&normed[0], &normed[1], &normed[2], &normed[3]];
         Ok(self.forward_normed(gpu, k, pass, normed, grid, height, width)?)
@@ -1134,11 +1283,25 @@ impl NetworkGpu {
         Ok(schedule.stage("encoder", |pass| self.encoder.embed(gpu, k, pass, &inputs.normalised))?)
     }
 
-    /// Matcher features `[V, 64, H/4, W/4]`.
+    /// Matcher features `[V, 64, H/4, W/4]`, a chunk of views per submission (the stem's
+    /// `[V, 64, H/2, W/2]` exceeds a binding from 8 base-size views).
     pub fn matcher(&self, schedule: &mut Schedule<'_>, inputs: &Inputs) -> Result<Maps, EngineError> {
         let gpu = schedule.gpu();
         let k = &self.kernels;
-        Ok(schedule.stage("matcher", |pass| self.matcher.forward(gpu, k, pass, &inputs.normalised))?)
+        let (v, h, w) = (inputs.views, inputs.height, inputs.width);
+        let (fh, fw) = self.matcher.out_size(h, w);
+        let features = Maps::zeros(gpu, "matcher features", v, MATCHER_CHANNELS as u32, fh, fw)?;
+        let view_bytes = 4 * self.matcher.view_elements(h, w);
+        for views in chunks(gpu, "matcher activation of one view", v, view_bytes)? {
+            schedule.stage("matcher", |pass| {
+                let first = views.start;
+                let images = inputs.normalised.views(gpu, k, pass, views)?;
+                let part = self.matcher.forward(gpu, k, pass, &images)?;
+                features.set_views(gpu, k, pass, first, &part);
+                Ok(())
+            })?;
+        }
+        Ok(features)
     }
 
     /// Per-view cost volumes `[V, T, 2H/14, 2W/14]` from the matcher's raw features
@@ -1289,39 +1452,63 @@ impl NetworkGpu {
         })?)
     }
 
-    /// The head on the trunk's step outputs: `[V, 5, H, W]`.
+    /// The head on the trunk's steps: `[V, 5, H, W]`, a chunk of views per submission
+    /// (its finest maps, `[V, 128, H/3.5, W/3.5]` at base, exceed a binding from 11 views).
     pub fn head(
         &self,
         schedule: &mut Schedule<'_>,
         inputs: &Inputs,
-        steps: &[Tokens],
+        steps: &[Step],
     ) -> Result<Maps, EngineError> {
         let gpu = schedule.gpu();
         let k = &self.kernels;
         let grid = self.grid(inputs);
-        schedule.stage("head", |pass| {
-            Ok(self.head.forward(gpu, k, pass, steps, grid, inputs.height, inputs.width))
-        })?
+        let (v, h, w) = (inputs.views, inputs.height, inputs.width);
+        let out = Maps::zeros(gpu, "head output", v, HEAD_OUT_CHANNELS as u32, h, w)?;
+        let view_bytes = 4 * self.head.view_elements(grid, h, w);
+        for views in chunks(gpu, "head activation of one view", v, view_bytes)? {
+            schedule.stage("head", |pass| {
+                let first = views.start;
+                let part = self.head.forward(gpu, k, pass, steps, views, grid, h, w).map_err(gpu_error)?;
+                out.set_views(gpu, k, pass, first, &part);
+                Ok(())
+            })?;
+        }
+        Ok(out)
     }
 
-    /// The encoder `[V, N, C]`.
+    /// The encoder `[V, N, C]`: the embedding, then one submission per block (a stage's
+    /// intermediates stay allocated until it has run), then the final norm.
     pub fn encoder(&self, schedule: &mut Schedule<'_>, inputs: &Inputs) -> Result<Tokens, EngineError> {
         let gpu = schedule.gpu();
         let k = &self.kernels;
-        schedule.stage("encoder", |pass| Ok(self.encoder.forward(gpu, k, pass, &inputs.normalised)))?
+        let mut x = self.encoder_embedding(schedule, inputs)?;
+        for b in &self.encoder.blocks {
+            x = schedule.stage("encoder", |pass| {
+                b.forward(gpu, k, pass, &x, inputs.views, None).map_err(gpu_error)
+            })?;
+        }
+        Ok(schedule.stage("encoder", |pass| self.encoder.finish(gpu, k, pass, &x).map_err(gpu_error))?)
     }
 
-    /// The trunk's K step outputs `[V, N, 2C]` from the cost tokens.
+    /// The trunk's K steps from the cost tokens, one submission per step.
     pub fn trunk(
         &self,
         schedule: &mut Schedule<'_>,
         inputs: &Inputs,
         tokens: &Tokens,
-    ) -> Result<Vec<Tokens>, EngineError> {
+    ) -> Result<Vec<Step>, EngineError> {
         let gpu = schedule.gpu();
         let k = &self.kernels;
         let grid = self.grid(inputs);
-        schedule.stage("trunk", |pass| Ok(self.trunk.forward(gpu, k, pass, tokens, grid)))?
+        let mut steps: Vec<Step> = Vec::with_capacity(self.trunk.steps);
+        for _ in 0..self.trunk.steps {
+            let x = steps.last().map_or(tokens, |s| &s.global);
+            let step =
+                schedule.stage("trunk", |pass| self.trunk.step(gpu, k, pass, x, grid).map_err(gpu_error))?;
+            steps.push(step);
+        }
+        Ok(steps)
     }
 
     /// Per-pixel outputs from the head's channels (MODEL.md §5.6).
@@ -1365,10 +1552,8 @@ impl NetworkGpu {
 
     /// The whole forward pass: images `[V, 3, H, W]` in [0, 1], cameras rebased on view 0
     /// at processing size, the hypotheses' depth range. Stages (timed when `timed`):
-    /// encoder, matcher, cost volume, trunk, head.
-    ///
-    /// Until the attention kernel lands this stops at the first encoder block with an
-    /// error that names it.
+    /// inputs, encoder, matcher, cost volume, ray map, ray tokens, cost tokens, trunk,
+    /// head, outputs (several submissions share a name where a stage is split).
     pub fn forward(
         &self,
         gpu: &Gpu,

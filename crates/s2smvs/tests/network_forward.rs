@@ -10,7 +10,7 @@
 //! GELU MLP that stays below 1e-5, and 1e-4 leaves room for the exp of the outputs and
 //! the transcendental approximations on the GPU (erf, exp).
 
-use s2smvs::network::{stage_totals, Maps, NetworkGpu, Tokens};
+use s2smvs::network::{stage_totals, Maps, NetworkGpu, Step, Tokens};
 use s2smvs::Gpu;
 use s2smvs_geometry::{rebase_to_first_view, Camera, DepthRange};
 use s2smvs_network::{init_weights, Config, Model, Tensor as HostTensor};
@@ -18,7 +18,7 @@ use s2smvs_reference::network::{
     embed, forward_with_intermediates, layer_norm, linear, mlp, normalise_images, resize_bicubic_pos_embed,
     rope_2d, Intermediates, NetworkOutputs,
 };
-use s2smvs_runtime::Schedule;
+use s2smvs_runtime::{GpuError, Schedule};
 use s2smvs_scene::{render, SceneSpec};
 use std::sync::OnceLock;
 
@@ -35,9 +35,12 @@ struct Fixture {
 
 fn fixture() -> &'static Fixture {
     static F: OnceLock<Fixture> = OnceLock::new();
-    F.get_or_init(|| {
+    F.get_or_init(|| Fixture::new(Config::tiny()))
+}
+
+impl Fixture {
+    fn new(config: Config) -> Fixture {
         let gpu = Gpu::new().expect("a GPU adapter (lavapipe on CI)");
-        let config = Config::tiny();
         let model = Model::from_tensors(config.clone(), init_weights(&config, 1)).unwrap();
         let scene = render(&SceneSpec { views: 3, width: 84, height: 56, seed: 2 });
         let cams: Vec<Camera> = scene.views.iter().map(|v| v.camera).collect();
@@ -53,7 +56,7 @@ fn fixture() -> &'static Fixture {
         let (out, inter) = forward_with_intermediates(&model, &images, &cameras, &range).unwrap();
         let net = NetworkGpu::new(&gpu, &model).unwrap();
         Fixture { gpu, model, net, images, cameras, range, out, inter }
-    })
+    }
 }
 
 /// Max |got − want| / max |want|, asserted below `tolerance`; printed for the record.
@@ -75,6 +78,25 @@ fn compare(name: &str, got: &[f32], want: &[f32], tolerance: f64) -> f64 {
     );
     assert!(rel <= tolerance, "{name}: relative error {rel:.3e} above {tolerance:.0e}");
     rel
+}
+
+/// A reference trunk step `concat(frame, global)` `[V, N, 2C]` as the GPU's two halves.
+fn split_step(gpu: &Gpu, t: &HostTensor) -> Step {
+    let [v, n, c2] = t.dims();
+    let half = |part: usize| {
+        let data =
+            t.data.chunks(c2).flat_map(|row| row[part * c2 / 2..(part + 1) * c2 / 2].to_vec()).collect();
+        Tokens::upload(gpu, "reference trunk step half", &HostTensor::new([v, n, c2 / 2], data)).unwrap()
+    };
+    Step { frame: half(0), global: half(1) }
+}
+
+/// The GPU's two halves of a trunk step, concatenated on the host as the reference's.
+fn joined_step(gpu: &Gpu, step: &Step) -> Vec<f32> {
+    let (frame, global): (Vec<f32>, Vec<f32>) =
+        (gpu.read(&step.frame.tensor).unwrap(), gpu.read(&step.global.tensor).unwrap());
+    let c = step.frame.shape.channels as usize;
+    frame.chunks(c).zip(global.chunks(c)).flat_map(|(a, b)| a.iter().chain(b).copied()).collect()
 }
 
 fn upload_maps(gpu: &Gpu, t: &HostTensor) -> Maps {
@@ -215,19 +237,15 @@ fn head_with_its_layer_norm_matches_the_reference() {
     let f = fixture();
     let mut s = Schedule::new(&f.gpu, false);
     let inputs = f.net.inputs(&mut s, &f.images, &f.cameras).unwrap();
-    let steps: Vec<Tokens> = f
-        .inter
-        .trunk_steps
-        .iter()
-        .map(|t| Tokens::upload(&f.gpu, "reference trunk step", t).unwrap())
-        .collect();
+    let steps: Vec<Step> = f.inter.trunk_steps.iter().map(|t| split_step(&f.gpu, t)).collect();
     let out = f.net.head(&mut s, &inputs, &steps).unwrap();
     let got: Vec<f32> = f.gpu.read(&out.tensor).unwrap();
     compare("head output (GPU LayerNorm)", &got, &f.inter.head_output.data, 1e-4);
 }
 
-/// The frame block's q/k path: `qkv(norm1 x)`, per-head LayerNorm of q and k, 2D RoPE
-/// (rows + 1, columns + 1), against the reference's ops composed on the CPU.
+/// The frame block's q/k path: `qkv(norm1 x)` (as three Linears q, k, v), per-head
+/// LayerNorm of q and k, 2D RoPE (rows + 1, columns + 1), against the reference's ops
+/// composed on the CPU.
 #[test]
 fn frame_block_qkv_norm_and_rope_match_the_reference() {
     let f = fixture();
@@ -261,8 +279,12 @@ fn frame_block_qkv_norm_and_rope_match_the_reference() {
             Ok(f.net.trunk.frame.attn.qkv_normed(&f.gpu, k, pass, &h, Some((4, 6))).unwrap())
         })
         .unwrap();
-    let got: Vec<f32> = f.gpu.read(&got.tensor).unwrap();
-    compare("frame block qkv (norm1, qkv, q/k norm, RoPE)", &got, &qkv.data, 1e-4);
+    for (part, (name, t)) in ["q", "k", "v"].iter().zip(&got).enumerate() {
+        let want: Vec<f32> =
+            qkv.data.chunks(3 * c).flat_map(|row| row[part * c..(part + 1) * c].to_vec()).collect();
+        let got: Vec<f32> = f.gpu.read(&t.tensor).unwrap();
+        compare(&format!("frame block {name} (norm1, qkv, q/k norm, RoPE)"), &got, &want, 1e-4);
+    }
 }
 
 /// A block's second half `x + ls2·mlp(norm2 x)` (LayerNorm, GELU matmul, LayerScale
@@ -301,4 +323,79 @@ fn forward_matches_the_reference() {
     compare("forward points", &host.points, &f.out.points, 1e-4);
     compare("forward points_head", &host.points_head, &f.out.points_head, 1e-4);
     compare("forward confidence", &host.confidence, &f.out.confidence, 1e-4);
+}
+
+/// The whole forward with every per-view convolution stage split into one-view chunks:
+/// the storage-binding limit is lowered (after the weights are uploaded) to 350 kB, above
+/// the largest tensor kept whole (the ray map `[3, 6, 56, 84]`, 339 kB) but below two
+/// views of the matcher's stem (301 kB each) and of the head's finest maps. The tiny
+/// model's own head is too narrow for that (its largest map is its output, which is kept
+/// whole), so this model widens the head to 128 features (196 kB per view at refinenet 1).
+/// Same tolerance as the unchunked forward.
+#[test]
+fn forward_in_chunks_of_views_matches_the_reference() {
+    let mut f = Fixture::new(Config { head_features: 128, ..Config::tiny() });
+    f.gpu.limit_storage_binding(350_000);
+    let maps = f.net.forward(&f.gpu, &f.images, &f.cameras, &f.range, false).unwrap();
+    for stage in ["matcher", "head"] {
+        let chunks = maps.stages.iter().filter(|s| s.name == stage).count();
+        assert_eq!(chunks, 3, "{stage}: one submission per view");
+    }
+    let host = maps.read(&f.gpu).unwrap();
+    compare("chunked forward depth", &host.depth, &f.out.depth, 1e-4);
+    compare("chunked forward points", &host.points, &f.out.points, 1e-4);
+    compare("chunked forward points_head", &host.points_head, &f.out.points_head, 1e-4);
+    compare("chunked forward confidence", &host.confidence, &f.out.confidence, 1e-4);
+}
+
+/// The token stages (encoder, both merges, trunk) with a 20 KiB storage-binding limit: the
+/// token tensors `[3·25, 64]` (19.2 kB) and each of q, k, v fit, the fused qkv and the
+/// MLP hidden `[75, 256]` (77 kB) do not, so the MLPs run in 4 chunks of rows and the
+/// merges in 2. Inputs the stages do not compute (images, ray map, the reference's
+/// tokens and volumes) are uploaded before the limit is lowered. Same tolerance as the
+/// unchunked stages.
+#[test]
+fn token_stages_in_chunks_of_rows_match_the_reference() {
+    let f = fixture();
+    let mut gpu = Gpu::new().unwrap();
+    let net = NetworkGpu::new(&gpu, &f.model).unwrap();
+    let mut s = Schedule::new(&gpu, false);
+    let inputs = net.inputs(&mut s, &f.images, &f.cameras).unwrap();
+    let rays = net.ray_map(&mut s, &inputs).unwrap();
+    drop(s);
+    let ray_tokens = Tokens::upload(&gpu, "reference ray tokens", &f.inter.ray_tokens).unwrap();
+    let cost_tokens = Tokens::upload(&gpu, "reference cost tokens", &f.inter.cost_tokens).unwrap();
+    let volumes = upload_maps(&gpu, &f.inter.cost_volumes);
+    let limit = 20 << 10;
+    gpu.limit_storage_binding(limit);
+    for (name, elements) in [("whole mlp hidden", 75 * 256), ("fused qkv", 75 * 3 * 64)] {
+        let refused = gpu.zeros(name, 4 * elements);
+        assert!(matches!(refused, Err(GpuError::TensorTooLarge { .. })), "{name} must not fit {limit} bytes");
+    }
+    let mut s = Schedule::new(&gpu, false);
+    let encoder = net.encoder(&mut s, &inputs).unwrap();
+    compare(
+        "chunked encoder tokens",
+        &gpu.read::<f32>(&encoder.tensor).unwrap(),
+        &f.inter.encoder_tokens.data,
+        1e-4,
+    );
+    let rays_merged = net.ray_tokens(&mut s, &encoder, &rays).unwrap();
+    compare(
+        "chunked ray tokens",
+        &gpu.read::<f32>(&rays_merged.tensor).unwrap(),
+        &f.inter.ray_tokens.data,
+        1e-4,
+    );
+    let costs_merged = net.cost_tokens(&mut s, &ray_tokens, &volumes).unwrap();
+    compare(
+        "chunked cost tokens",
+        &gpu.read::<f32>(&costs_merged.tensor).unwrap(),
+        &f.inter.cost_tokens.data,
+        1e-4,
+    );
+    let steps = net.trunk(&mut s, &inputs, &cost_tokens).unwrap();
+    for (i, (step, want)) in steps.iter().zip(&f.inter.trunk_steps).enumerate() {
+        compare(&format!("chunked trunk step {}", i + 1), &joined_step(&gpu, step), &want.data, 1e-4);
+    }
 }

@@ -1,11 +1,12 @@
 //! Fused multi-head attention with online softmax (`shaders/attention.wgsl`).
 //!
-//! Layouts: `qkv [batches·tokens, 3, heads, head_dim]` (the qkv Linear output as is,
-//! rows q, k, v per token as in DINOv2; q and k already through
-//! [`Normalization::qk_norm_rope`](super::normalization::Normalization::qk_norm_rope)
-//! where the block has them), `out [batches·tokens, heads·head_dim]`. `batches`
+//! Layouts: `q`, `k`, `v` and `out` `[batches·tokens, heads·head_dim]` (the q, k and v
+//! Linear outputs as they are; q and k already through
+//! [`Normalization::head_norm_rope`](super::normalization::Normalization::head_norm_rope)
+//! where the block has them). Three tensors rather than one fused qkv so that each fits a
+//! storage binding on its own at 16 base-size views (77 MB each; fused 230 MB). `batches`
 //! independent sequences of `tokens` tokens: frame attention is `batches = V` sequences
-//! of N tokens, global attention one sequence of V·N. Memory beyond the two tensors:
+//! of N tokens, global attention one sequence of V·N. Memory beyond the four tensors:
 //! none (the N x N scores are never stored).
 //!
 //! `head_dim` is a pipeline constant, one of 16, 32, 48, 64 (base 64, the test-sized
@@ -117,18 +118,25 @@ impl Attention {
     }
 
     /// `out = softmax(q·kᵀ·head_dim^−0.5)·v` per head within each sequence.
+    #[allow(clippy::too_many_arguments)]
     pub fn encode(
         &self,
         gpu: &Gpu,
         pass: &mut wgpu::ComputePass<'_>,
         shape: AttentionShape,
-        qkv: &Tensor,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
         out: &Tensor,
     ) -> Result<(), ShapeError> {
         let AttentionShape { batches, tokens, heads } = shape;
         let rows = batches as u64 * tokens as u64;
         let width = heads as u64 * self.head_dim as u64;
-        require_elements("attention", qkv, 3 * rows * width, "qkv [B·N, 3, heads, head_dim]")?;
+        for (t, what) in
+            [(q, "q [B·N, heads·head_dim]"), (k, "k [B·N, heads·head_dim]"), (v, "v [B·N, heads·head_dim]")]
+        {
+            require_elements("attention", t, rows * width, what)?;
+        }
         require_elements("attention", out, rows * width, "out [B·N, heads·head_dim]")?;
         if rows == 0 || heads == 0 {
             return Ok(());
@@ -143,7 +151,13 @@ impl Attention {
         }
         let p = AttentionParams { batches, tokens, heads, scale: (self.head_dim as f32).powf(-0.5) };
         let params = gpu.uniform("attention", &p);
-        let bindings = [(0, params.as_entire_binding()), (1, qkv.binding()), (2, out.binding())];
+        let bindings = [
+            (0, params.as_entire_binding()),
+            (1, q.binding()),
+            (2, k.binding()),
+            (3, v.binding()),
+            (4, out.binding()),
+        ];
         let entry = self.variant.entry();
         match self.variant {
             AttentionVariant::Registers => {
@@ -163,14 +177,15 @@ impl Attention {
     pub fn benchmark(&self, gpu: &Gpu, shape: AttentionShape, repeats: u32) -> Result<f64, GpuError> {
         let rows = shape.batches as u64 * shape.tokens as u64;
         let width = shape.heads as u64 * self.head_dim as u64;
-        let qkv = gpu.zeros("bench qkv", 3 * rows * width * 4)?;
-        let out = gpu.zeros("bench attention out", rows * width * 4)?;
+        let zeros = |name: &str| gpu.zeros(name, rows * width * 4);
+        let (q, k, v, out) =
+            (zeros("bench q")?, zeros("bench k")?, zeros("bench v")?, zeros("bench attention out")?);
         let small = AttentionShape { batches: 1, tokens: shape.tokens.min(64), ..shape };
         let seconds = super::matmul::seconds_per_run(
             gpu,
             repeats,
-            |pass| self.encode(gpu, pass, small, &qkv, &out).expect("benchmark shape fits"),
-            |pass| self.encode(gpu, pass, shape, &qkv, &out).expect("benchmark shape fits"),
+            |pass| self.encode(gpu, pass, small, &q, &k, &v, &out).expect("benchmark shape fits"),
+            |pass| self.encode(gpu, pass, shape, &q, &k, &v, &out).expect("benchmark shape fits"),
         )?;
         Ok(shape.flops(self.head_dim) / seconds / 1e9)
     }
@@ -184,16 +199,6 @@ mod tests {
     use s2smvs_network::Tensor as HostTensor;
     use s2smvs_reference::network::scaled_dot_product_attention;
 
-    /// The reference on the same qkv: split into q, k, v `[batches, tokens, heads·hd]`.
-    fn reference(qkv: &[f32], shape: AttentionShape, head_dim: usize) -> Vec<f32> {
-        let (b, n, c) = (shape.batches as usize, shape.tokens as usize, shape.heads as usize * head_dim);
-        let part = |which: usize| {
-            let data = qkv.chunks(3 * c).flat_map(|row| row[which * c..(which + 1) * c].to_vec()).collect();
-            HostTensor::new([b, n, c], data)
-        };
-        scaled_dot_product_attention(&part(0), &part(1), &part(2), shape.heads as usize).data
-    }
-
     fn check(kernel: &Attention, shape: AttentionShape, spread: f32) {
         let gpu = test_scenes::gpu();
         let hd = kernel.head_dim() as usize;
@@ -201,11 +206,14 @@ mod tests {
         let c = shape.heads as usize * hd;
         // Scores of spread·|q||k|·hd^-0.5: spread 4 makes them reach ±20 and more, so the
         // running max moves and rescales matter.
-        let qkv: Vec<f32> = values(rows * 3 * c, 31).iter().map(|v| spread * v).collect();
-        let input = gpu.upload("qkv", &qkv).unwrap();
+        let part = |seed: u32| -> Vec<f32> { values(rows * c, seed).iter().map(|v| spread * v).collect() };
+        let (q, k, v) = (part(31), part(32), part(33));
+        let (gq, gk, gv) =
+            (gpu.upload("q", &q).unwrap(), gpu.upload("k", &k).unwrap(), gpu.upload("v", &v).unwrap());
         let out = gpu.zeros("out", (rows * c * 4) as u64).unwrap();
-        run(gpu, |pass| kernel.encode(gpu, pass, shape, &input, &out).unwrap());
-        let expected = reference(&qkv, shape, hd);
+        run(gpu, |pass| kernel.encode(gpu, pass, shape, &gq, &gk, &gv, &out).unwrap());
+        let host = |data: Vec<f32>| HostTensor::new([shape.batches as usize, shape.tokens as usize, c], data);
+        let expected = scaled_dot_product_attention(&host(q), &host(k), &host(v), shape.heads as usize).data;
         // Outputs are convex mixes of values ≤ spread; f32 scores carry ~hd·ulp(|s|),
         // which moves weights by that factor relatively (|s| ≤ spread²·√hd), and the sums
         // over N keys add √N·ulp: 2e-5·spread² relative to the values' scale.

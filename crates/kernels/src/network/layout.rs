@@ -125,26 +125,46 @@ impl Layout {
         self.strided_copy(gpu, pass, [batch, n, c], image, read, None, output, Strides::dense(n, c, 0));
     }
 
-    /// `[B, N, C1] ++ [B, N, C2]` → `[B, N, C1 + C2]` (`torch.cat(dim=-1)`); `a` and `b`
-    /// give the batch and token counts (which must agree) and their channels.
+    /// `count` consecutive elements from element `from` of `input` to element `to` of
+    /// `output`: moves a chunk's views or rows between whole tensors and chunk-sized ones.
+    #[allow(clippy::too_many_arguments)]
+    pub fn copy(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        input: &Tensor,
+        from: u32,
+        output: &Tensor,
+        to: u32,
+        count: u32,
+    ) {
+        let at = |base| Strides { batch: 0, row: 0, col: 1, base };
+        self.strided_copy(gpu, pass, [1, 1, count], input, at(from), None, output, at(to));
+    }
+
+    /// Rows `rows` of `[R, C1]` and of `[R, C2]` side by side → `[rows.len(), C1 + C2]`
+    /// (`torch.cat(dim=-1)` of a row range: layers whose concatenated input exceeds a
+    /// storage binding take it a chunk of rows at a time).
     #[allow(clippy::too_many_arguments)]
     pub fn concat_channels(
         &self,
         gpu: &Gpu,
         pass: &mut wgpu::ComputePass<'_>,
         first: &Tensor,
-        a: TokenShape,
+        first_channels: u32,
         second: &Tensor,
-        b: TokenShape,
+        second_channels: u32,
+        rows: std::ops::Range<u32>,
         output: &Tensor,
     ) {
-        assert!(a.batch == b.batch && a.tokens == b.tokens, "concat_channels: {a:?} vs {b:?}");
-        let rows = a.batch * a.tokens;
-        let width = a.channels + b.channels;
-        for (part, shape, offset) in [(first, a, 0), (second, b, a.channels)] {
+        let width = first_channels + second_channels;
+        let count = rows.end - rows.start;
+        for (part, channels, offset) in
+            [(first, first_channels, 0), (second, second_channels, first_channels)]
+        {
             let write = Strides { batch: 0, row: width, col: 1, base: offset };
-            let read = Strides::dense(rows, shape.channels, 0);
-            self.strided_copy(gpu, pass, [1, rows, shape.channels], part, read, None, output, write);
+            let read = Strides::dense(count, channels, rows.start * channels);
+            self.strided_copy(gpu, pass, [1, count, channels], part, read, None, output, write);
         }
     }
 
@@ -276,15 +296,30 @@ pub(crate) mod tests {
         let tokens_out = gpu.zeros("tokens", shape.count() * 4).unwrap();
         let image_out = gpu.zeros("image back", shape.count() * 4).unwrap();
         let concat_out = gpu.zeros("concat", (shape.count() + other_shape.count()) * 4).unwrap();
+        // Rows 50..131 of the 189 (a chunk of the chunked merges), and elements 7..107 copied
+        // to 3.. of a tensor whose other elements stay zero.
+        let (first, last) = (50usize, 131usize);
+        let part_out = gpu.zeros("concat rows", ((last - first) * 12) as u64 * 4).unwrap();
+        let copied = gpu.zeros("copied", 110 * 4).unwrap();
+        let (c1, c2) = (c as u32, 7);
         run(gpu, |pass| {
             layout.image_to_tokens(gpu, pass, &image_in, shape, &tokens_out);
             layout.tokens_to_image(gpu, pass, &tokens_out, shape, &image_out);
-            layout.concat_channels(gpu, pass, &tokens_out, shape, &other_in, other_shape, &concat_out);
+            let all = 0..shape.batch * shape.tokens;
+            layout.concat_channels(gpu, pass, &tokens_out, c1, &other_in, c2, all, &concat_out);
+            let part = first as u32..last as u32;
+            layout.concat_channels(gpu, pass, &tokens_out, c1, &other_in, c2, part, &part_out);
+            layout.copy(gpu, pass, &image_in, 7, &copied, 3, 100);
         });
         // Pure data movement: exact.
         assert_eq!(read(gpu, &tokens_out), tokens.data);
         assert_eq!(read(gpu, &image_out), tokens_to_image(&tokens, h, w).data);
-        assert_eq!(read(gpu, &concat_out), concat_last(&tokens, &other).data);
+        let concatenated = concat_last(&tokens, &other).data;
+        assert_eq!(read(gpu, &concat_out), concatenated);
+        assert_eq!(read(gpu, &part_out), concatenated[first * 12..last * 12]);
+        let mut want = vec![0.0; 110];
+        want[3..103].copy_from_slice(&image.data[7..107]);
+        assert_eq!(read(gpu, &copied), want);
     }
 
     #[test]

@@ -2,7 +2,9 @@
 //!
 //! Layouts (row-major f32): `x [M, K]`, `weight [N, K]` (PyTorch `Linear.weight`),
 //! `bias [N]`, `gamma [N]`, `y [M, N]`. `K` must be a multiple of 4 (rows are read as
-//! vec4); every network shape is. Leading batch dimensions fold into `M`.
+//! vec4); every network shape is. Leading batch dimensions fold into `M`. `x` and `y` may
+//! be row ranges of larger tensors ([`RowOffsets`], [`Matmul::encode_at`]): layers whose
+//! intermediates would exceed a storage binding run over chunks of rows that way.
 //!
 //! Two variants compute the same product, picked per adapter by [`MatmulVariant::for_profile`]:
 //! [`MatmulVariant::Registers`] on CPU rasterisers (lavapipe: 32x16 outputs per invocation,
@@ -131,6 +133,14 @@ impl MatmulShape {
     }
 }
 
+/// The first row of `x` read and of `y` written: the product runs on `x[x.., :]` into
+/// `y[y.., :]` of tensors that hold more rows than the shape's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct RowOffsets {
+    pub x: u32,
+    pub y: u32,
+}
+
 /// What happens to each product `v = (X·Wᵀ)[m, n] + b[n]` before it is stored.
 #[derive(Clone, Copy)]
 pub enum Epilogue<'a> {
@@ -151,6 +161,9 @@ struct MatmulParams {
     inner: u32,
     cols: u32,
     epilogue: u32,
+    x_row: u32,
+    y_row: u32,
+    _pad: [u32; 2],
 }
 
 pub struct Matmul {
@@ -208,6 +221,23 @@ impl Matmul {
         epilogue: Epilogue<'_>,
         y: &Tensor,
     ) -> Result<(), ShapeError> {
+        self.encode_at(gpu, pass, shape, RowOffsets::default(), x, weight, bias, epilogue, y)
+    }
+
+    /// The same on rows `offsets.x ..` of `x` into rows `offsets.y ..` of `y`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn encode_at(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        shape: MatmulShape,
+        offsets: RowOffsets,
+        x: &Tensor,
+        weight: &Tensor,
+        bias: Option<&Tensor>,
+        epilogue: Epilogue<'_>,
+        y: &Tensor,
+    ) -> Result<(), ShapeError> {
         let MatmulShape { rows, inner, cols } = shape;
         if !inner.is_multiple_of(4) {
             return Err(ShapeError {
@@ -216,9 +246,9 @@ impl Matmul {
             });
         }
         let (m, k, n) = (rows as u64, inner as u64, cols as u64);
-        require_elements("matmul", x, m * k, "x [M, K]")?;
+        require_elements("matmul", x, (offsets.x as u64 + m) * k, "x [M, K] from its row offset")?;
         require_elements("matmul", weight, n * k, "weight [N, K]")?;
-        require_elements("matmul", y, m * n, "y [M, N]")?;
+        require_elements("matmul", y, (offsets.y as u64 + m) * n, "y [M, N] from its row offset")?;
         if let Some(b) = bias {
             require_elements("matmul", b, n, "bias [N]")?;
         }
@@ -247,7 +277,16 @@ impl Matmul {
                 message: format!("tiles {tiles:?} exceed {limit} per dimension"),
             });
         }
-        let params = gpu.uniform("matmul", &MatmulParams { rows, inner, cols, epilogue: flags });
+        let p = MatmulParams {
+            rows,
+            inner,
+            cols,
+            epilogue: flags,
+            x_row: offsets.x,
+            y_row: offsets.y,
+            _pad: [0; 2],
+        };
+        let params = gpu.uniform("matmul", &p);
         let bindings = [
             (0, params.as_entire_binding()),
             (1, x.binding()),
@@ -369,6 +408,40 @@ pub(crate) mod tests {
                     (0..plain.len()).map(|i| case.residual[i] + case.gamma[i % n] * product[i]).collect();
                 assert_close(&what("layer scale"), &run_case(&kernel, &case, "gamma"), &scaled, tol, tol);
             }
+        }
+    }
+
+    /// A row range of larger tensors (the chunked MLP): rows 37.. of a 3-row-longer x
+    /// (not a multiple of the 32 block rows or 64 tile rows) into rows 5.. of a y whose
+    /// other rows must stay as they were, with the residual epilogue reading the range.
+    #[test]
+    fn row_offsets_read_and_write_only_their_range() {
+        let gpu = test_scenes::gpu();
+        let (m, k, n, skip_x, skip_y) = (70usize, 36usize, 65usize, 37usize, 5usize);
+        let case = Case::new(m as u32, k as u32, n as u32);
+        let mut x = values(skip_x * k, 6);
+        x.extend(&case.x);
+        let before = values((skip_y + m + 3) * n, 7);
+        let mut expected = before.clone();
+        for (i, v) in case.product().iter().enumerate() {
+            expected[skip_y * n + i] += case.gamma[i % n] * v;
+        }
+        for kernel in kernels() {
+            let xt = gpu.upload("x", &x).unwrap();
+            let w = gpu.upload("weight", &case.weight).unwrap();
+            let b = gpu.upload("bias", &case.bias).unwrap();
+            let g = gpu.upload("gamma", &case.gamma).unwrap();
+            let y = gpu.upload("y", &before).unwrap();
+            let offsets = RowOffsets { x: skip_x as u32, y: skip_y as u32 };
+            let epilogue = Epilogue::Residual { gamma: Some(&g) };
+            run(gpu, |pass| {
+                kernel.encode_at(gpu, pass, case.shape, offsets, &xt, &w, Some(&b), epilogue, &y).unwrap()
+            });
+            // As every_epilogue_matches_the_reference_on_awkward_sizes (K = 36). Rows outside
+            // the range must come back as they were: a stray write there is off by O(1).
+            let tol = 2e-5 * (k as f32).sqrt();
+            let what = format!("{:?} rows {skip_x}.. into {skip_y}..", kernel.variant());
+            assert_close(&what, &gpu.read::<f32>(&y).unwrap(), &expected, tol, tol);
         }
     }
 

@@ -1,13 +1,13 @@
 //! LayerNorm and the trunk's per-head q/k LayerNorm + 2D RoPE
 //! (`shaders/normalization.wgsl`).
 //!
-//! The q/k norm and RoPE run as their own pass over the qkv Linear output rather than
+//! The q/k norm and RoPE run as their own pass over the q and the k Linear outputs rather than
 //! inside the attention kernel: attention reads every key once per block of queries
 //! (`N / queries-per-block` times), so normalising and rotating at the load would repeat
 //! that work per read, while this pass touches each q and k once (O(N·C), well under 1%
 //! of attention's O(N²·C)).
 
-use super::matmul::{require_elements, ShapeError};
+use super::matmul::{require_elements, RowOffsets, ShapeError};
 use crate::Shader;
 use bytemuck::{Pod, Zeroable};
 use s2smvs_runtime::{Gpu, GpuError, Tensor};
@@ -22,7 +22,9 @@ struct NormParams {
     rows: u32,
     dim: u32,
     eps: f32,
-    _pad: u32,
+    x_row: u32,
+    y_row: u32,
+    _pad: [u32; 3],
 }
 
 #[repr(C)]
@@ -59,17 +61,17 @@ pub struct Rope {
     pub base: f32,
 }
 
-/// Where the heads are in the qkv Linear output `[tokens, 3, heads, head_dim]`.
+/// The heads of a q or k Linear output `[tokens, heads, head_dim]`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct QkvShape {
+pub struct HeadShape {
     pub tokens: u32,
     pub heads: u32,
     pub head_dim: u32,
 }
 
-impl QkvShape {
+impl HeadShape {
     pub fn elements(&self) -> u64 {
-        3 * self.tokens as u64 * self.heads as u64 * self.head_dim as u64
+        self.tokens as u64 * self.heads as u64 * self.head_dim as u64
     }
 }
 
@@ -82,7 +84,7 @@ pub struct Normalization {
 impl Normalization {
     pub fn new(gpu: &Gpu) -> Result<Self, GpuError> {
         Ok(Normalization {
-            shader: Shader::new(gpu, FILE, &["layer_norm", "qk_norm_rope"])?,
+            shader: Shader::new(gpu, FILE, &["layer_norm", "head_norm_rope"])?,
             unused: gpu.zeros("normalization unused", 16)?,
         })
     }
@@ -99,18 +101,35 @@ impl Normalization {
         x: &Tensor,
         y: &Tensor,
     ) -> Result<(), ShapeError> {
+        self.layer_norm_at(gpu, pass, rows, dim, RowOffsets::default(), affine, x, y)
+    }
+
+    /// The same on rows `offsets.x ..` of `x` into rows `offsets.y ..` of `y`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn layer_norm_at(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        rows: u32,
+        dim: u32,
+        offsets: RowOffsets,
+        affine: NormAffine<'_>,
+        x: &Tensor,
+        y: &Tensor,
+    ) -> Result<(), ShapeError> {
         if dim == 0 || !dim.is_multiple_of(4) {
             return Err(ShapeError {
                 kernel: "layer_norm",
                 message: format!("dimension {dim} is not a positive multiple of 4"),
             });
         }
-        let elements = rows as u64 * dim as u64;
-        require_elements("layer_norm", x, elements, "x [rows, dim]")?;
-        require_elements("layer_norm", y, elements, "y [rows, dim]")?;
+        let rows_from = |first: u32| (first as u64 + rows as u64) * dim as u64;
+        require_elements("layer_norm", x, rows_from(offsets.x), "x [rows, dim] from its row offset")?;
+        require_elements("layer_norm", y, rows_from(offsets.y), "y [rows, dim] from its row offset")?;
         require_elements("layer_norm", affine.weight, dim as u64, "weight [dim]")?;
         require_elements("layer_norm", affine.bias, dim as u64, "bias [dim]")?;
-        let params = gpu.uniform("layer_norm", &NormParams { rows, dim, eps: affine.eps, _pad: 0 });
+        let p = NormParams { rows, dim, eps: affine.eps, x_row: offsets.x, y_row: offsets.y, _pad: [0; 3] };
+        let params = gpu.uniform("layer_norm", &p);
         let bindings = [
             (0, params.as_entire_binding()),
             (1, x.binding()),
@@ -122,45 +141,36 @@ impl Normalization {
         Ok(())
     }
 
-    /// In place on `qkv` `[tokens, 3, heads, head_dim]`: q and k of every head get their
-    /// LayerNorm over head_dim (`q_norm`, `k_norm`: both or neither), then `rope` if given.
-    /// v is untouched. With RoPE `head_dim` is a multiple of 4.
-    #[allow(clippy::too_many_arguments)]
-    pub fn qk_norm_rope(
+    /// In place on `x` `[tokens, heads, head_dim]` (q or k): every head gets its
+    /// LayerNorm over head_dim with `norm` (q_norm for q, k_norm for k) if given, then
+    /// `rope` if given. With RoPE `head_dim` is a multiple of 4.
+    pub fn head_norm_rope(
         &self,
         gpu: &Gpu,
         pass: &mut wgpu::ComputePass<'_>,
-        shape: QkvShape,
-        norms: Option<(NormAffine<'_>, NormAffine<'_>)>,
+        shape: HeadShape,
+        norm: Option<NormAffine<'_>>,
         rope: Option<Rope>,
-        qkv: &Tensor,
+        x: &Tensor,
     ) -> Result<(), ShapeError> {
-        let QkvShape { tokens, heads, head_dim } = shape;
-        require_elements("qk_norm_rope", qkv, shape.elements(), "qkv [tokens, 3, heads, head_dim]")?;
+        let HeadShape { tokens, heads, head_dim } = shape;
+        require_elements("head_norm_rope", x, shape.elements(), "x [tokens, heads, head_dim]")?;
         let mut flags = 0;
         let mut eps = 0.0;
-        let mut affine = [&self.unused; 4];
-        if let Some((q, k)) = norms {
-            if q.eps != k.eps {
-                return Err(ShapeError {
-                    kernel: "qk_norm_rope",
-                    message: format!("q and k norms have different eps ({} and {})", q.eps, k.eps),
-                });
-            }
-            for (t, what) in
-                [(q.weight, "q weight"), (q.bias, "q bias"), (k.weight, "k weight"), (k.bias, "k bias")]
-            {
-                require_elements("qk_norm_rope", t, head_dim as u64, what)?;
+        let mut affine = [&self.unused; 2];
+        if let Some(n) = norm {
+            for (t, what) in [(n.weight, "weight"), (n.bias, "bias")] {
+                require_elements("head_norm_rope", t, head_dim as u64, what)?;
             }
             flags |= QK_NORM;
-            eps = q.eps;
-            affine = [q.weight, q.bias, k.weight, k.bias];
+            eps = n.eps;
+            affine = [n.weight, n.bias];
         }
         let (mut tokens_per_frame, mut grid_width, mut offset, mut log2_base) = (1, 1, 0.0, 0.0);
         if let Some(r) = rope {
             if !head_dim.is_multiple_of(4) {
                 return Err(ShapeError {
-                    kernel: "qk_norm_rope",
+                    kernel: "head_norm_rope",
                     message: format!("RoPE needs head_dim divisible by 4, not {head_dim}"),
                 });
             }
@@ -169,7 +179,7 @@ impl Normalization {
                 || !r.tokens_per_frame.is_multiple_of(r.grid_width)
             {
                 return Err(ShapeError {
-                    kernel: "qk_norm_rope",
+                    kernel: "head_norm_rope",
                     message: format!(
                         "{} tokens per frame are not rows of {} patches",
                         r.tokens_per_frame, r.grid_width
@@ -195,16 +205,14 @@ impl Normalization {
             eps,
             _pad: [0; 3],
         };
-        let params = gpu.uniform("qk_norm_rope", &p);
+        let params = gpu.uniform("head_norm_rope", &p);
         let bindings = [
             (0, params.as_entire_binding()),
-            (5, qkv.binding()),
+            (5, x.binding()),
             (6, affine[0].binding()),
             (7, affine[1].binding()),
-            (8, affine[2].binding()),
-            (9, affine[3].binding()),
         ];
-        self.shader.dispatch(gpu, pass, "qk_norm_rope", &bindings, 2 * tokens as u64 * heads as u64);
+        self.shader.dispatch(gpu, pass, "head_norm_rope", &bindings, tokens as u64 * heads as u64);
         Ok(())
     }
 }
@@ -256,70 +264,87 @@ mod tests {
         }
     }
 
+    /// Rows 70.. of x into rows 3.. of y (70 + 77 rows cross workgroups of 64 unevenly);
+    /// y's other rows must stay as they were.
     #[test]
-    fn qk_norm_and_rope_match_the_reference_and_leave_v_alone() {
+    fn layer_norm_on_a_row_range_writes_only_that_range() {
         let gpu = test_scenes::gpu();
         let kernel = Normalization::new(gpu).unwrap();
-        // 3 frames of a 4 x 5 patch grid; head_dim 32 (tiny model) and 64 (base).
+        let (rows, dim, skip_x, skip_y) = (77usize, 68usize, 70usize, 3usize);
+        let x = values((skip_x + rows) * dim, 7);
+        let weight: Vec<f32> = values(dim, 8).iter().map(|v| 1.0 + 0.5 * v).collect();
+        let bias = values(dim, 9);
+        let before = values((skip_y + rows + 2) * dim, 10);
+        let (xt, wt, bt, y) = (
+            gpu.upload("x", &x).unwrap(),
+            gpu.upload("w", &weight).unwrap(),
+            gpu.upload("b", &bias).unwrap(),
+            gpu.upload("y", &before).unwrap(),
+        );
+        let affine = NormAffine { weight: &wt, bias: &bt, eps: 1e-6 };
+        let offsets = RowOffsets { x: skip_x as u32, y: skip_y as u32 };
+        run(gpu, |pass| {
+            kernel.layer_norm_at(gpu, pass, rows as u32, dim as u32, offsets, affine, &xt, &y).unwrap()
+        });
+        let normed = layer_norm(
+            &HostTensor::new([rows, dim], x[skip_x * dim..].to_vec()),
+            &HostTensor::new([dim], weight),
+            &HostTensor::new([dim], bias),
+            1e-6,
+        );
+        let mut expected = before;
+        expected[skip_y * dim..(skip_y + rows) * dim].copy_from_slice(&normed.data);
+        // As layer_norm_matches_the_reference_with_both_epsilons_and_a_large_mean; a write
+        // outside the range would be off by O(1).
+        assert_close("layer norm on rows 70..", &gpu.read::<f32>(&y).unwrap(), &expected, 2e-5, 2e-5);
+    }
+
+    #[test]
+    fn head_norm_and_rope_match_the_reference() {
+        let gpu = test_scenes::gpu();
+        let kernel = Normalization::new(gpu).unwrap();
+        // 3 frames of a 4 x 5 patch grid; head_dim 32 (tiny model) and 64 (base); 3 heads
+        // so that 60 tokens give 180 threads, crossing workgroups of 64 unevenly.
         for (head_dim, with_norm, with_rope) in
             [(32u32, true, true), (64, true, true), (64, false, true), (32, true, false)]
         {
-            let (frames, grid_h, grid_w, heads) = (3usize, 4usize, 5usize, 2usize);
+            let (frames, grid_h, grid_w, heads) = (3usize, 4usize, 5usize, 3usize);
             let hd = head_dim as usize;
             let tokens = frames * grid_h * grid_w;
-            let qkv = values(tokens * 3 * heads * hd, 11);
-            let affine_values: Vec<Vec<f32>> = (0..4)
-                .map(|i| values(hd, 20 + i).iter().map(|v| if i % 2 == 0 { 1.0 + v } else { *v }).collect())
-                .collect();
-            let affine: Vec<Tensor> =
-                affine_values.iter().map(|v| gpu.upload("affine", v).unwrap()).collect();
-            let buffer = gpu.upload("qkv", &qkv).unwrap();
+            let x = values(tokens * heads * hd, 11);
+            let weight: Vec<f32> = values(hd, 20).iter().map(|v| 1.0 + v).collect();
+            let bias = values(hd, 21);
+            let (wt, bt) = (gpu.upload("weight", &weight).unwrap(), gpu.upload("bias", &bias).unwrap());
+            let buffer = gpu.upload("x", &x).unwrap();
             let eps = 1e-6;
-            let norms = with_norm.then_some((
-                NormAffine { weight: &affine[0], bias: &affine[1], eps },
-                NormAffine { weight: &affine[2], bias: &affine[3], eps },
-            ));
+            let norm = with_norm.then_some(NormAffine { weight: &wt, bias: &bt, eps });
             let rope = with_rope.then_some(Rope {
                 tokens_per_frame: (grid_h * grid_w) as u32,
                 grid_width: grid_w as u32,
                 offset: ROPE_OFFSET as f32,
                 base: ROPE_BASE as f32,
             });
-            let shape = QkvShape { tokens: tokens as u32, heads: heads as u32, head_dim };
-            run(gpu, |pass| kernel.qk_norm_rope(gpu, pass, shape, norms, rope, &buffer).unwrap());
-            // The reference on the same data: split q and k rows, norm, rotate, put back.
-            let mut expected = qkv.clone();
-            for which in 0..2 {
-                let rows: Vec<f32> = (0..tokens * heads)
-                    .flat_map(|r| {
-                        let (t, h) = (r / heads, r % heads);
-                        let at = ((t * 3 + which) * heads + h) * hd;
-                        qkv[at..at + hd].to_vec()
-                    })
-                    .collect();
-                let mut rows = HostTensor::new([tokens * heads, hd], rows);
-                if with_norm {
-                    let w = HostTensor::new([hd], affine_values[2 * which].clone());
-                    let b = HostTensor::new([hd], affine_values[2 * which + 1].clone());
-                    rows = layer_norm(&rows, &w, &b, eps);
-                }
-                for (r, head) in rows.data.chunks_mut(hd).enumerate() {
-                    let patch = (r / heads) % (grid_h * grid_w);
-                    if with_rope {
-                        rope_2d(head, patch / grid_w + ROPE_OFFSET, patch % grid_w + ROPE_OFFSET);
-                    }
-                    let (t, h) = (r / heads, r % heads);
-                    let at = ((t * 3 + which) * heads + h) * hd;
-                    expected[at..at + hd].copy_from_slice(head);
+            let shape = HeadShape { tokens: tokens as u32, heads: heads as u32, head_dim };
+            run(gpu, |pass| kernel.head_norm_rope(gpu, pass, shape, norm, rope, &buffer).unwrap());
+            // The reference on the same data: every head a row, normed, then rotated.
+            let mut expected = HostTensor::new([tokens * heads, hd], x);
+            if with_norm {
+                expected =
+                    layer_norm(&expected, &HostTensor::new([hd], weight), &HostTensor::new([hd], bias), eps);
+            }
+            for (r, head) in expected.data.chunks_mut(hd).enumerate() {
+                let patch = (r / heads) % (grid_h * grid_w);
+                if with_rope {
+                    rope_2d(head, patch / grid_w + ROPE_OFFSET, patch % grid_w + ROPE_OFFSET);
                 }
             }
             // O(1) values; the f32 angle (position ≤ 5 times a frequency ≤ 1) is off by
             // ≤ 1 ulp of 5 and f32 sin/cos add a few ulp: 1e-5 absolute.
             let got = gpu.read::<f32>(&buffer).unwrap();
             assert_close(
-                &format!("qk norm/rope d={head_dim} norm={with_norm} rope={with_rope}"),
+                &format!("head norm/rope d={head_dim} norm={with_norm} rope={with_rope}"),
                 &got,
-                &expected,
+                &expected.data,
                 1e-5,
                 1e-5,
             );
