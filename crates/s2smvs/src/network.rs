@@ -7,7 +7,8 @@
 //! images → normalise → encoder tokens `[V, N, C]`; ray map → `ray_embed` → ray merge;
 //! normalised images → matcher `[V, 64, H/4, W/4]` → L2-normalised pixel-major features
 //! → global cost volume → per-view volumes `[V, T, 2h, 2w]` → `cost_embed` → cost merge;
-//! trunk (K steps `[V, N, 2C]`) → DPT head `[V, 5, H, W]` → per-pixel outputs.
+//! trunk (K steps of frame and global outputs `[V, N, C]` each) → DPT head (on their
+//! concatenations) `[V, 5, H, W]` → per-pixel outputs.
 //!
 //! **Storage-binding limits.** Every tensor must fit one storage binding (128 MiB on
 //! lavapipe); memory grows linearly with the views (no `(V·N)²` buffer: attention never
@@ -587,7 +588,7 @@ impl Block {
     }
 
     /// `x += ls2·mlp(norm2 x)` in place (the block's second half), a chunk of rows at a
-    /// time: the hidden activation `[rows, 4C]` exceeds a binding from 8 base-size views.
+    /// time: the hidden activation `[rows, 4C]` exceeds a binding at 8 base-size views.
     /// Each chunk is normalised from its rows of `x`, goes through fc1 (GELU) into a
     /// chunk-sized hidden tensor, and fc2 adds it back into the same rows.
     pub fn mlp_residual(
@@ -1284,7 +1285,7 @@ impl NetworkGpu {
     }
 
     /// Matcher features `[V, 64, H/4, W/4]`, a chunk of views per submission (the stem's
-    /// `[V, 64, H/2, W/2]` exceeds a binding from 8 base-size views).
+    /// `[V, 64, H/2, W/2]` exceeds a binding from 7 base-size views).
     pub fn matcher(&self, schedule: &mut Schedule<'_>, inputs: &Inputs) -> Result<Maps, EngineError> {
         let gpu = schedule.gpu();
         let k = &self.kernels;
