@@ -10,7 +10,7 @@
 //! GELU MLP that stays below 1e-5, and 1e-4 leaves room for the exp of the outputs and
 //! the transcendental approximations on the GPU (erf, exp).
 
-use s2smvs::network::{stage_totals, Maps, NetworkGpu, Step, Tokens};
+use s2smvs::network::{chunks, stage_totals, Maps, NetworkGpu, Step, Tokens};
 use s2smvs::Gpu;
 use s2smvs_geometry::{rebase_to_first_view, Camera, DepthRange};
 use s2smvs_network::{init_weights, Config, Model, Tensor as HostTensor};
@@ -397,5 +397,20 @@ fn token_stages_in_chunks_of_rows_match_the_reference() {
     let steps = net.trunk(&mut s, &inputs, &cost_tokens).unwrap();
     for (i, (step, want)) in steps.iter().zip(&f.inter.trunk_steps).enumerate() {
         compare(&format!("chunked trunk step {}", i + 1), &joined_step(&gpu, step), &want.data, 1e-4);
+    }
+}
+
+/// Chunks cover every item once, in order, each within the binding limit, the last one
+/// shorter; an item larger than the limit is refused by the name it was given.
+#[test]
+fn chunks_cover_the_items_within_the_limit_or_refuse_by_name() {
+    let gpu = &fixture().gpu;
+    let limit = gpu.binding_limit();
+    let ranges = chunks(gpu, "rows", 10, limit / 3).unwrap();
+    assert_eq!(ranges, vec![0..3, 3..6, 6..9, 9..10]);
+    assert_eq!(chunks(gpu, "rows", 2, limit / 3).unwrap(), vec![0..2]);
+    match chunks(gpu, "one huge row", 10, limit + 4) {
+        Err(GpuError::TensorTooLarge { name, .. }) => assert_eq!(name, "one huge row"),
+        other => panic!("expected a refusal by name, got {other:?}"),
     }
 }
