@@ -15,7 +15,7 @@
 //! Σ = 1 + e^u as a ratio within 1e-3; the cost volumes 1e-4 (the f32 frustum box and
 //! cell positions move trilinear taps by ~1e-6 cells; costs are bounded by 1).
 
-use s2smvs::network::{NetworkGpu, Tokens};
+use s2smvs::network::{NetworkGpu, Step, Tokens};
 use s2smvs::Gpu;
 use s2smvs_runtime::Schedule;
 use s2smvs_tests::torch_fixture::{
@@ -60,7 +60,7 @@ fn gpu_forward_matches_pytorch_stage_by_stage() {
     assert_eq!(steps.len(), model.config.steps);
     for (k, step) in steps.iter().enumerate() {
         let name = format!("output.trunk_step{}", k + 1);
-        compare(&format!("trunk_step{} (GPU)", k + 1), &read(&step.tensor), f.tensor(&name), NET, None);
+        compare(&format!("trunk_step{} (GPU)", k + 1), &step.read(&gpu).unwrap(), f.tensor(&name), NET, None);
     }
     let head = net.head(&mut s, &inputs, &steps).unwrap();
     compare("head_raw (GPU)", &read(&head.tensor), f.tensor("output.head_raw"), NET, None);
@@ -93,14 +93,17 @@ fn gpu_trunk_and_head_match_pytorch_from_pytorch_inputs() {
     let steps = net.trunk(&mut s, &inputs, &merged).unwrap();
     for (k, step) in steps.iter().enumerate() {
         let name = format!("output.trunk_step{}", k + 1);
-        let got: Vec<f32> = gpu.read(&step.tensor).unwrap();
-        compare(&format!("trunk_step{} (GPU, isolated)", k + 1), &got, f.tensor(&name), NET, None);
+        compare(
+            &format!("trunk_step{} (GPU, isolated)", k + 1),
+            &step.read(&gpu).unwrap(),
+            f.tensor(&name),
+            NET,
+            None,
+        );
     }
 
-    let torch_steps: Vec<Tokens> = (1..=model.config.steps)
-        .map(|k| {
-            Tokens::upload(&gpu, "torch trunk step", f.tensor(&format!("output.trunk_step{k}"))).unwrap()
-        })
+    let torch_steps: Vec<Step> = (1..=model.config.steps)
+        .map(|k| Step::upload(&gpu, "torch trunk step", f.tensor(&format!("output.trunk_step{k}"))).unwrap())
         .collect();
     let head = net.head(&mut s, &inputs, &torch_steps).unwrap();
     let got: Vec<f32> = gpu.read(&head.tensor).unwrap();

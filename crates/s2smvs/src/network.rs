@@ -738,6 +738,28 @@ pub struct Step {
     pub global: Tokens,
 }
 
+impl Step {
+    /// A step given as `concat(frame, global)` `[V, N, 2C]` (the reference's and
+    /// PyTorch's layout), uploaded as its two halves.
+    pub fn upload(gpu: &Gpu, name: &str, t: &host::Tensor) -> Result<Step, GpuError> {
+        let [v, n, c2] = t.dims();
+        let half = |part: usize, what: &str| {
+            let data =
+                t.data.chunks(c2).flat_map(|row| row[part * c2 / 2..(part + 1) * c2 / 2].to_vec()).collect();
+            Tokens::upload(gpu, &format!("{name} ({what})"), &host::Tensor::new([v, n, c2 / 2], data))
+        };
+        Ok(Step { frame: half(0, "frame")?, global: half(1, "global")? })
+    }
+
+    /// Both halves read back and concatenated per token: `[V, N, 2C]`.
+    pub fn read(&self, gpu: &Gpu) -> Result<Vec<f32>, GpuError> {
+        let frame: Vec<f32> = gpu.read(&self.frame.tensor)?;
+        let global: Vec<f32> = gpu.read(&self.global.tensor)?;
+        let c = self.frame.shape.channels as usize;
+        Ok(frame.chunks(c).zip(global.chunks(c)).flat_map(|(a, b)| a.iter().chain(b).copied()).collect())
+    }
+}
+
 /// The looped trunk (MODEL.md §5.4): one frame block and one global block shared
 /// across `steps`.
 pub struct Trunk {

@@ -80,25 +80,6 @@ fn compare(name: &str, got: &[f32], want: &[f32], tolerance: f64) -> f64 {
     rel
 }
 
-/// A reference trunk step `concat(frame, global)` `[V, N, 2C]` as the GPU's two halves.
-fn split_step(gpu: &Gpu, t: &HostTensor) -> Step {
-    let [v, n, c2] = t.dims();
-    let half = |part: usize| {
-        let data =
-            t.data.chunks(c2).flat_map(|row| row[part * c2 / 2..(part + 1) * c2 / 2].to_vec()).collect();
-        Tokens::upload(gpu, "reference trunk step half", &HostTensor::new([v, n, c2 / 2], data)).unwrap()
-    };
-    Step { frame: half(0), global: half(1) }
-}
-
-/// The GPU's two halves of a trunk step, concatenated on the host as the reference's.
-fn joined_step(gpu: &Gpu, step: &Step) -> Vec<f32> {
-    let (frame, global): (Vec<f32>, Vec<f32>) =
-        (gpu.read(&step.frame.tensor).unwrap(), gpu.read(&step.global.tensor).unwrap());
-    let c = step.frame.shape.channels as usize;
-    frame.chunks(c).zip(global.chunks(c)).flat_map(|(a, b)| a.iter().chain(b).copied()).collect()
-}
-
 fn upload_maps(gpu: &Gpu, t: &HostTensor) -> Maps {
     let [b, c, h, w] = t.dims();
     Maps {
@@ -237,7 +218,12 @@ fn head_with_its_layer_norm_matches_the_reference() {
     let f = fixture();
     let mut s = Schedule::new(&f.gpu, false);
     let inputs = f.net.inputs(&mut s, &f.images, &f.cameras).unwrap();
-    let steps: Vec<Step> = f.inter.trunk_steps.iter().map(|t| split_step(&f.gpu, t)).collect();
+    let steps: Vec<Step> = f
+        .inter
+        .trunk_steps
+        .iter()
+        .map(|t| Step::upload(&f.gpu, "reference trunk step", t).unwrap())
+        .collect();
     let out = f.net.head(&mut s, &inputs, &steps).unwrap();
     let got: Vec<f32> = f.gpu.read(&out.tensor).unwrap();
     compare("head output (GPU LayerNorm)", &got, &f.inter.head_output.data, 1e-4);
@@ -396,7 +382,7 @@ fn token_stages_in_chunks_of_rows_match_the_reference() {
     );
     let steps = net.trunk(&mut s, &inputs, &cost_tokens).unwrap();
     for (i, (step, want)) in steps.iter().zip(&f.inter.trunk_steps).enumerate() {
-        compare(&format!("chunked trunk step {}", i + 1), &joined_step(&gpu, step), &want.data, 1e-4);
+        compare(&format!("chunked trunk step {}", i + 1), &step.read(&gpu).unwrap(), &want.data, 1e-4);
     }
 }
 
