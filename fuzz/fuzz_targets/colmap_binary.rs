@@ -11,15 +11,9 @@ use libfuzzer_sys::fuzz_target;
 use s2smvs_input::{parse_colmap, ColmapEncoding};
 use std::path::Path;
 
-/// The three files of an input (crates/input/tests/fuzz_regressions.rs splits alike).
-fn split(data: &[u8]) -> [&[u8]; 3] {
-    let Some((head, rest)) = data.split_first_chunk::<4>() else { return [data, &[], &[]] };
-    let cameras_len = usize::from(u16::from_le_bytes([head[0], head[1]])).min(rest.len());
-    let (cameras, rest) = rest.split_at(cameras_len);
-    let images_len = usize::from(u16::from_le_bytes([head[2], head[3]])).min(rest.len());
-    let (images, points) = rest.split_at(images_len);
-    [cameras, images, points]
-}
+#[path = "../colmap_split.rs"]
+mod colmap_split;
+use colmap_split::split;
 
 fuzz_target!(|data: &[u8]| {
     let [cameras, images, points] = split(data);

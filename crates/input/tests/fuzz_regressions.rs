@@ -6,6 +6,10 @@
 use s2smvs_input::{decode_image, image_header_size, parse_camera_json, parse_colmap, ColmapEncoding};
 use std::path::{Path, PathBuf};
 
+#[path = "../../../fuzz/colmap_split.rs"]
+mod colmap_split;
+use colmap_split::split;
+
 fn regressions(target: &str) -> Vec<(PathBuf, Vec<u8>)> {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fuzz/regressions").join(target);
     let mut files: Vec<(PathBuf, Vec<u8>)> = std::fs::read_dir(&dir)
@@ -19,17 +23,6 @@ fn regressions(target: &str) -> Vec<(PathBuf, Vec<u8>)> {
     files.sort();
     assert!(!files.is_empty(), "{} holds no inputs", dir.display());
     files
-}
-
-/// The three files of a COLMAP fuzz input, split as fuzz/fuzz_targets/colmap_*.rs do:
-/// a 4-byte header of two u16 little-endian lengths (cameras, images), then the files.
-fn split(data: &[u8]) -> [&[u8]; 3] {
-    let Some((head, rest)) = data.split_first_chunk::<4>() else { return [data, &[], &[]] };
-    let cameras_len = usize::from(u16::from_le_bytes([head[0], head[1]])).min(rest.len());
-    let (cameras, rest) = rest.split_at(cameras_len);
-    let images_len = usize::from(u16::from_le_bytes([head[2], head[3]])).min(rest.len());
-    let (images, points) = rest.split_at(images_len);
-    [cameras, images, points]
 }
 
 fn colmap(target: &str, encoding: ColmapEncoding) {

@@ -21,6 +21,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
+mod common;
+use common::copy_dir;
+
 const SMALL: SceneSpec = SceneSpec { views: 4, width: 168, height: 112, seed: 1 };
 const FULL_SIZE: ProcessingSize = ProcessingSize { height: 112, width: 168 };
 const THIRD_SIZE: ProcessingSize = ProcessingSize { height: 56, width: 84 };
@@ -38,19 +41,6 @@ fn colmap_input(scene: &Path) -> Input {
 
 fn read_scene(scene: &Path) -> InputScene {
     read_colmap(&scene.join("sparse"), &scene.join("images")).unwrap()
-}
-
-fn copy_dir(from: &Path, to: &Path) {
-    fs::create_dir_all(to).unwrap();
-    for entry in fs::read_dir(from).unwrap() {
-        let entry = entry.unwrap();
-        let target = to.join(entry.file_name());
-        if entry.file_type().unwrap().is_dir() {
-            copy_dir(&entry.path(), &target);
-        } else {
-            fs::copy(entry.path(), target).unwrap();
-        }
-    }
 }
 
 /// Every file under `dir`, recursively.
