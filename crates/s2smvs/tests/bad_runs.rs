@@ -450,3 +450,35 @@ fn a_run_killed_half_way_leaves_a_recognisably_incomplete_folder() {
     assert!(temps.is_empty(), "stale temp files after a complete rerun: {temps:?}");
     assert_eq!(fs::read(out.join("notes.txt")).unwrap(), b"mine");
 }
+
+/// The device destroyed from another thread at 20 points of a running reconstruction
+/// (0 to 152 ms in; a run takes about 100 ms on lavapipe here): every run either
+/// completes or returns `GpuError::DeviceLost` — no panic, no hang, no other error, even
+/// when the loss lands between a submission and its readback.
+#[test]
+fn a_device_lost_mid_run_is_a_typed_error() {
+    let model = read_colmap(&scene(TABLE).join("sparse"), &scene(TABLE).join("images")).unwrap();
+    let cameras = rebase_to_first_view(&model.cameras());
+    let (w, h) = (cameras[0].width as usize, cameras[0].height as usize);
+    let images = vec![0.5f32; cameras.len() * 3 * w * h];
+    let views = Views { images: &images, cameras: &cameras };
+    let range = DepthRange::new(0.5, 20.0).unwrap();
+    let mut lost = 0;
+    for delay_ms in (0u64..20).map(|i| i * 8) {
+        let gpu = application_gpu();
+        let kernels = Classical::new(&gpu).unwrap();
+        let device = gpu.device.clone();
+        let destroyer = std::thread::spawn(move || {
+            std::thread::sleep(std::time::Duration::from_millis(delay_ms));
+            device.destroy();
+        });
+        let result = kernels.reconstruct(&gpu, &views, range, &ClassicalSettings::default());
+        destroyer.join().unwrap();
+        match result {
+            Ok(_) => {}
+            Err(e) if is_device_lost(&e) => lost += 1,
+            Err(e) => panic!("destroyed {delay_ms} ms in: expected a lost device, got {e:?}"),
+        }
+    }
+    assert!(lost > 0, "no run saw its device lost");
+}
