@@ -2,7 +2,7 @@
 
 mod common;
 
-use common::TempDir;
+use common::{png_declaring, TempDir};
 use glam::{DMat3, DVec3};
 use image::{ImageBuffer, Luma, LumaA, Rgb, Rgba};
 use s2smvs_geometry::{Camera, Intrinsics};
@@ -176,18 +176,6 @@ fn a_view_image_of_the_wrong_size_is_refused_with_both_sizes() {
     assert!(msg.contains("rotated"), "{msg}");
 }
 
-/// CRC-32 (PNG's), to forge a header.
-fn crc32(bytes: &[u8]) -> u32 {
-    let mut crc = !0u32;
-    for &b in bytes {
-        crc ^= u32::from(b);
-        for _ in 0..8 {
-            crc = if crc & 1 == 1 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
-        }
-    }
-    !crc
-}
-
 #[test]
 fn broken_missing_or_oversized_images_are_errors_naming_the_file() {
     let dir = TempDir::new("bad-images");
@@ -201,21 +189,11 @@ fn broken_missing_or_oversized_images_are_errors_naming_the_file() {
 
     // A valid header claiming 20000 x 20000 RGB pixels (1.2 GB) and an empty IDAT:
     // refused from the header, naming the size it declares.
-    let mut ihdr = b"IHDR".to_vec();
-    ihdr.extend_from_slice(&20000u32.to_be_bytes());
-    ihdr.extend_from_slice(&20000u32.to_be_bytes());
-    ihdr.extend_from_slice(&[8, 2, 0, 0, 0]);
-    let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
-    png.extend_from_slice(&13u32.to_be_bytes());
-    png.extend_from_slice(&ihdr);
-    png.extend_from_slice(&crc32(&ihdr).to_be_bytes());
     let huge = dir.path().join("huge.png");
     // Without any IDAT the header is incomplete: still an error naming the file.
-    std::fs::write(&huge, &png).unwrap();
+    std::fs::write(&huge, png_declaring(20000, 20000, false)).unwrap();
     assert!(load_image(&huge).unwrap_err().to_string().contains("huge.png"));
-    png.extend_from_slice(&0u32.to_be_bytes());
-    png.extend_from_slice(b"IDAT");
-    png.extend_from_slice(&crc32(b"IDAT").to_be_bytes());
+    let png = png_declaring(20000, 20000, true);
     std::fs::write(&huge, &png).unwrap();
     let err = load_image(&huge).unwrap_err();
     assert!(matches!(&err, InputError::BadImage { .. }), "{err:?}");

@@ -1437,12 +1437,7 @@ impl NetworkGpu {
         encoder_tokens: &Tokens,
         rays: &Maps,
     ) -> Result<Tokens, EngineError> {
-        let gpu = schedule.gpu();
-        let k = &self.kernels;
-        Ok(schedule.stage("ray tokens", |pass| {
-            let r = self.ray_embed.embed(gpu, k, pass, rays)?;
-            self.ray_merge.merge(gpu, k, pass, encoder_tokens, &r).map_err(gpu_error)
-        })?)
+        self.embed_and_merge(schedule, "ray tokens", (&self.ray_embed, &self.ray_merge), encoder_tokens, rays)
     }
 
     /// `cost_merge(concat(ray tokens, cost_embed(volumes)))`: `[V, N, C]`, the trunk's input.
@@ -1452,11 +1447,29 @@ impl NetworkGpu {
         ray_tokens: &Tokens,
         volumes: &Maps,
     ) -> Result<Tokens, EngineError> {
+        self.embed_and_merge(
+            schedule,
+            "cost tokens",
+            (&self.cost_embed, &self.cost_merge),
+            ray_tokens,
+            volumes,
+        )
+    }
+
+    /// `merge(concat(tokens, embed(maps)))` as stage `stage` (§5.2, §5.3).
+    fn embed_and_merge(
+        &self,
+        schedule: &mut Schedule<'_>,
+        stage: &str,
+        (embed, merge): (&Conv, &Mlp),
+        tokens: &Tokens,
+        maps: &Maps,
+    ) -> Result<Tokens, EngineError> {
         let gpu = schedule.gpu();
         let k = &self.kernels;
-        Ok(schedule.stage("cost tokens", |pass| {
-            let c = self.cost_embed.embed(gpu, k, pass, volumes)?;
-            self.cost_merge.merge(gpu, k, pass, ray_tokens, &c).map_err(gpu_error)
+        Ok(schedule.stage(stage, |pass| {
+            let embedded = embed.embed(gpu, k, pass, maps)?;
+            merge.merge(gpu, k, pass, tokens, &embedded).map_err(gpu_error)
         })?)
     }
 

@@ -7,8 +7,12 @@
 //! input (image subfolders, colliding stems, near-unit quaternions) is read safely.
 
 mod common;
+// The input crate's own test helpers (the forged PNG header), shared rather than copied.
+#[path = "../../input/tests/common/mod.rs"]
+mod input_support;
 
 use common::*;
+use input_support::png_declaring;
 use s2smvs_input::{load_image, parse_colmap, read_colmap, ColmapEncoding};
 use std::collections::BTreeSet;
 use std::fs;
@@ -1014,35 +1018,13 @@ fn image_size_differs_from_its_camera() {
     refused(&scene, &out, &[name, "the image is 56x42", "its camera is 112x84"]);
 }
 
-/// CRC-32 (PNG's), to forge a header.
-fn crc32(bytes: &[u8]) -> u32 {
-    let mut crc = !0u32;
-    for &b in bytes {
-        crc ^= u32::from(b);
-        for _ in 0..8 {
-            crc = if crc & 1 == 1 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
-        }
-    }
-    !crc
-}
-
 #[test]
 fn image_decompression_bomb() {
     let (scene, out) = setup("image-bomb");
     let name = &image_names(&scene)[0];
     // A 57-byte PNG whose header declares 60000 x 60000 RGB pixels (10.8 GB) and whose
     // one IDAT chunk is empty: refused from the header, before any decoding.
-    let mut ihdr = b"IHDR".to_vec();
-    ihdr.extend(60000u32.to_be_bytes());
-    ihdr.extend(60000u32.to_be_bytes());
-    ihdr.extend([8, 2, 0, 0, 0]);
-    let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
-    png.extend(13u32.to_be_bytes());
-    png.extend(&ihdr);
-    png.extend(crc32(&ihdr).to_be_bytes());
-    png.extend(0u32.to_be_bytes());
-    png.extend(b"IDAT");
-    png.extend(crc32(b"IDAT").to_be_bytes());
+    let png = png_declaring(60000, 60000, true);
     fs::write(scene.join("images").join(name), &png).unwrap();
     refused(&scene, &out, &[name, "60000x60000", "refused before decoding"]);
 }
