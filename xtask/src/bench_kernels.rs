@@ -37,9 +37,8 @@ fn measure(gpu: &Gpu, views: u32, global_tokens: u32, repeats: u32, both: bool) 
     let peak = Elementwise::new(gpu)?.fma_peak(gpu, 1 << 16, repeats)?;
     println!("fma peak: {peak:.1} GFLOP/s");
 
-    let native = MatmulVariant::for_profile(gpu.profile());
-    let others =
-        [MatmulVariant::Registers, MatmulVariant::Tiled].into_iter().filter(|v| both && *v != native);
+    let native = MatmulVariant::for_gpu(gpu);
+    let others = MatmulVariant::ALL.into_iter().filter(|v| both && *v != native && v.runs_on(gpu));
     let all_rows = views * VIEW_TOKENS;
     for variant in std::iter::once(native).chain(others) {
         let matmul = Matmul::with_variant(gpu, variant)?;
@@ -62,9 +61,8 @@ fn measure(gpu: &Gpu, views: u32, global_tokens: u32, repeats: u32, both: bool) 
         }
     }
 
-    let native = AttentionVariant::for_profile(gpu.profile());
-    let others =
-        [AttentionVariant::Registers, AttentionVariant::Tiled].into_iter().filter(|v| both && *v != native);
+    let native = AttentionVariant::for_gpu(gpu);
+    let others = AttentionVariant::ALL.into_iter().filter(|v| both && *v != native && v.runs_on(gpu));
     for variant in std::iter::once(native).chain(others) {
         let attention = Attention::with_variant(gpu, HEAD_DIM, variant)?;
         let frame = AttentionShape { batches: views, tokens: VIEW_TOKENS, heads: HEADS };

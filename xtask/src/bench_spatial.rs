@@ -193,12 +193,10 @@ pub fn time_max_pool(gpu: &Gpu, views: u32) -> Result<Measurement, GpuError> {
 /// Every measurement at `views` views with the adapter's convolution variant (and, with
 /// `both_variants`, the other one too).
 pub fn measure(gpu: &Gpu, views: u32, both_variants: bool) -> Result<Vec<Measurement>, GpuError> {
-    let chosen = ConvVariant::for_profile(gpu.profile());
+    let chosen = ConvVariant::for_gpu(gpu);
     let mut variants = vec![chosen];
     if both_variants {
-        variants.extend(
-            [ConvVariant::RegisterBlocked, ConvVariant::WorkgroupTiled].into_iter().filter(|v| *v != chosen),
-        );
+        variants.extend(ConvVariant::ALL.into_iter().filter(|v| *v != chosen && v.runs_on(gpu)));
     }
     let mut out = Vec::new();
     for case in base_cases(views) {

@@ -11,10 +11,13 @@ pub const SOURCES: &[(&str, &str)] = &[
     ("view_volumes.wgsl", include_str!("../../../shaders/view_volumes.wgsl")),
     ("classical_depth.wgsl", include_str!("../../../shaders/classical_depth.wgsl")),
     ("matmul.wgsl", include_str!("../../../shaders/matmul.wgsl")),
+    ("matmul_subgroups.wgsl", include_str!("../../../shaders/matmul_subgroups.wgsl")),
     ("attention.wgsl", include_str!("../../../shaders/attention.wgsl")),
+    ("attention_subgroups.wgsl", include_str!("../../../shaders/attention_subgroups.wgsl")),
     ("normalization.wgsl", include_str!("../../../shaders/normalization.wgsl")),
     ("elementwise.wgsl", include_str!("../../../shaders/elementwise.wgsl")),
     ("convolution.wgsl", include_str!("../../../shaders/convolution.wgsl")),
+    ("convolution_subgroups.wgsl", include_str!("../../../shaders/convolution_subgroups.wgsl")),
     ("pooling.wgsl", include_str!("../../../shaders/pooling.wgsl")),
     ("resample.wgsl", include_str!("../../../shaders/resample.wgsl")),
     ("layout.wgsl", include_str!("../../../shaders/layout.wgsl")),
@@ -24,7 +27,17 @@ pub const SOURCES: &[(&str, &str)] = &[
 /// standalone GELU of elementwise.wgsl): the other family's source is compiled in front
 /// of theirs. Its resources and entry points come along unused; naga and the derived
 /// pipeline layouts only consider what an entry point uses.
-const DEPENDENCIES: &[(&str, &[&str])] = &[("matmul.wgsl", &["elementwise.wgsl"])];
+const DEPENDENCIES: &[(&str, &[&str])] = &[
+    ("matmul.wgsl", &["elementwise.wgsl"]),
+    ("matmul_subgroups.wgsl", &["elementwise.wgsl", "matmul.wgsl"]),
+    ("attention_subgroups.wgsl", &["attention.wgsl"]),
+    ("convolution_subgroups.wgsl", &["convolution.wgsl"]),
+];
+
+/// Families that use subgroup builtins: they validate only on devices with the subgroup
+/// feature, and their kernels assume `SUBGROUP_LANES` lanes per subgroup.
+pub const SUBGROUP_SOURCES: &[(&str, u32)] =
+    &[("matmul_subgroups.wgsl", 8), ("attention_subgroups.wgsl", 8), ("convolution_subgroups.wgsl", 8)];
 
 /// Threads per workgroup of every 1D kernel (`WORKGROUP` in common.wgsl).
 pub const WORKGROUP: u64 = 64;
@@ -59,6 +72,15 @@ impl Shader {
         source
     }
 
+    /// Whether `file` can run on `gpu`: every family can, except those using subgroups
+    /// where the device's subgroups are not the size they assume.
+    pub fn supported(gpu: &Gpu, file: &str) -> bool {
+        SUBGROUP_SOURCES
+            .iter()
+            .find(|(name, _)| *name == file)
+            .is_none_or(|(_, lanes)| gpu.report.subgroup_lanes == Some(*lanes))
+    }
+
     pub fn new(gpu: &Gpu, file: &str, entries: &[&'static str]) -> Result<Shader, GpuError> {
         let variants: Vec<Variant> =
             entries.iter().map(|e| Variant { label: e, entry: e, constants: &[] }).collect();
@@ -69,6 +91,16 @@ impl Shader {
     /// dispatched by its label: the compiler folds the constants, so a branch not
     /// taken costs neither time nor registers.
     pub fn with_variants(gpu: &Gpu, file: &str, variants: &[Variant]) -> Result<Shader, GpuError> {
+        if !Self::supported(gpu, file) {
+            let lanes = SUBGROUP_SOURCES.iter().find(|(name, _)| *name == file).map_or(0, |(_, l)| *l);
+            return Err(GpuError::Unsupported {
+                kernel: file.to_string(),
+                needs: format!(
+                    "subgroups of exactly {lanes} lanes (device: {:?})",
+                    gpu.report.subgroup_lanes
+                ),
+            });
+        }
         gpu.checked(file, || {
             let module = gpu.device.create_shader_module(wgpu::ShaderModuleDescriptor {
                 label: Some(file),
@@ -163,12 +195,20 @@ mod tests {
         for (file, _) in SOURCES {
             let module = naga::front::wgsl::parse_str(&Shader::source(file))
                 .unwrap_or_else(|e| panic!("{file}: {}", e.emit_to_string(&Shader::source(file))));
-            naga::valid::Validator::new(
-                naga::valid::ValidationFlags::all(),
-                naga::valid::Capabilities::empty(),
-            )
-            .validate(&module)
-            .unwrap_or_else(|e| panic!("{file}: {e:?}"));
+            // Ok or naga's message: its error type is large.
+            let validate = |capabilities| {
+                naga::valid::Validator::new(naga::valid::ValidationFlags::all(), capabilities)
+                    .validate(&module)
+                    .map(|_| ())
+                    .map_err(|e| format!("{file}: {e:?}"))
+            };
+            if SUBGROUP_SOURCES.iter().any(|(name, _)| name == file) {
+                validate(naga::valid::Capabilities::SUBGROUP).unwrap();
+                // Listed for a reason: without the capability it must be refused.
+                assert!(validate(naga::valid::Capabilities::empty()).is_err(), "{file} uses no subgroups");
+            } else {
+                validate(naga::valid::Capabilities::empty()).unwrap();
+            }
         }
     }
 }

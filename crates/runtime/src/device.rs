@@ -32,20 +32,24 @@ pub struct AdapterReport {
     pub max_storage_binding: u64,
     pub max_buffer_size: u64,
     pub max_workgroups_per_dimension: u32,
+    /// Lanes per subgroup where the device has the subgroup feature and one fixed
+    /// subgroup size; kernels that need subgroups run only where this is their size.
+    pub subgroup_lanes: Option<u32>,
 }
 
 impl std::fmt::Display for AdapterReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "{} ({}, {}, driver {}); kernels: {:?}; max storage binding {} MiB, max buffer {} MiB",
+            "{} ({}, {}, driver {}); kernels: {:?}; max storage binding {} MiB, max buffer {} MiB; subgroups: {}",
             self.name,
             self.backend,
             self.device_type,
             self.driver,
             self.profile,
             self.max_storage_binding >> 20,
-            self.max_buffer_size >> 20
+            self.max_buffer_size >> 20,
+            self.subgroup_lanes.map_or("none".to_string(), |n| format!("{n} lanes"))
         )
     }
 }
@@ -92,10 +96,12 @@ impl Gpu {
         // Ask for everything the adapter offers: the defaults cap storage bindings at
         // 128 MiB and buffers at 256 MiB, well below what real GPUs allow.
         let limits = adapter.limits();
+        // Subgroups where offered: lavapipe's matmul shares loads across a subgroup's lanes.
+        let features = adapter.features() & wgpu::Features::SUBGROUP;
         let (device, queue) = adapter
             .request_device(&wgpu::DeviceDescriptor {
                 label: Some("s2s-mvs"),
-                required_features: wgpu::Features::empty(),
+                required_features: features,
                 required_limits: limits,
                 experimental_features: wgpu::ExperimentalFeatures::disabled(),
                 memory_hints: wgpu::MemoryHints::Performance,
@@ -120,6 +126,9 @@ impl Gpu {
             max_storage_binding: limits.max_storage_buffer_binding_size,
             max_buffer_size: limits.max_buffer_size,
             max_workgroups_per_dimension: limits.max_compute_workgroups_per_dimension,
+            subgroup_lanes: (device.features().contains(wgpu::Features::SUBGROUP)
+                && info.subgroup_min_size == info.subgroup_max_size)
+                .then_some(info.subgroup_min_size),
         };
         let errors = Arc::new(Mutex::new(Vec::new()));
         let sink = errors.clone();

@@ -15,6 +15,9 @@ pub enum GpuError {
     DeviceLost(String),
     /// Reading a buffer back to the host failed.
     Readback { name: String, message: String },
+    /// A kernel variant needs a device capability this device lacks (a bug in variant
+    /// selection, or a variant forced by a test or benchmark).
+    Unsupported { kernel: String, needs: String },
 }
 
 impl std::fmt::Display for GpuError {
@@ -30,6 +33,7 @@ impl std::fmt::Display for GpuError {
             Self::OutOfMemory { stage } => write!(f, "GPU out of memory in {stage}"),
             Self::DeviceLost(m) => write!(f, "GPU device lost: {m}"),
             Self::Readback { name, message } => write!(f, "reading `{name}` back from the GPU failed: {message}"),
+            Self::Unsupported { kernel, needs } => write!(f, "kernel `{kernel}` needs {needs}, which this device lacks"),
         }
     }
 }

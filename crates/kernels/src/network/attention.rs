@@ -11,7 +11,7 @@
 //!
 //! `head_dim` is a pipeline constant, one of 16, 32, 48, 64 (base 64, the test-sized
 //! model 32), so an [`Attention`] is built for one head size. Variants per adapter
-//! ([`AttentionVariant::for_profile`]).
+//! ([`AttentionVariant::for_gpu`]).
 
 use super::matmul::{require_elements, ShapeError};
 use crate::shader::Variant;
@@ -19,10 +19,10 @@ use crate::Shader;
 use bytemuck::{Pod, Zeroable};
 use s2smvs_runtime::{Gpu, GpuError, KernelProfile, Tensor};
 
-const FILE: &str = "attention.wgsl";
 // Mirrors of the WGSL constants that shape the dispatch.
 const QUERIES: u64 = 16;
 const TILE_THREADS: u64 = 64;
+const SUBGROUP_LANES: u64 = 8;
 
 /// The head sizes the kernel holds (as 1 to 4 mat4 of 16 values), with their pipeline
 /// constants.
@@ -42,13 +42,34 @@ pub enum AttentionVariant {
     /// 64 queries per workgroup, one per thread, keys and values staged through
     /// workgroup memory 32 at a time.
     Tiled,
+    /// Registers' 16 queries per lane, with the 8 lanes of a subgroup on one head: each
+    /// lane loads one of every 8 keys and values and broadcasts it to the others (CPU
+    /// rasterisers with 8-lane subgroups).
+    Subgroups,
 }
 
 impl AttentionVariant {
-    pub fn for_profile(profile: KernelProfile) -> Self {
-        match profile {
+    pub const ALL: [AttentionVariant; 3] =
+        [AttentionVariant::Registers, AttentionVariant::Tiled, AttentionVariant::Subgroups];
+
+    /// The fastest variant that runs on `gpu`.
+    pub fn for_gpu(gpu: &Gpu) -> Self {
+        match gpu.profile() {
+            KernelProfile::Cpu if AttentionVariant::Subgroups.runs_on(gpu) => AttentionVariant::Subgroups,
             KernelProfile::Cpu => AttentionVariant::Registers,
             KernelProfile::Gpu => AttentionVariant::Tiled,
+        }
+    }
+
+    /// Whether the variant can run on `gpu` (Subgroups needs 8-lane subgroups).
+    pub fn runs_on(self, gpu: &Gpu) -> bool {
+        Shader::supported(gpu, self.file())
+    }
+
+    fn file(self) -> &'static str {
+        match self {
+            AttentionVariant::Registers | AttentionVariant::Tiled => "attention.wgsl",
+            AttentionVariant::Subgroups => "attention_subgroups.wgsl",
         }
     }
 
@@ -56,6 +77,7 @@ impl AttentionVariant {
         match self {
             AttentionVariant::Registers => "attention_registers",
             AttentionVariant::Tiled => "attention_tiled",
+            AttentionVariant::Subgroups => "attention_subgroups",
         }
     }
 }
@@ -93,10 +115,11 @@ pub struct Attention {
 impl Attention {
     /// The variant that suits the adapter, for heads of `head_dim`.
     pub fn new(gpu: &Gpu, head_dim: u32) -> Result<Self, GpuError> {
-        Self::with_variant(gpu, head_dim, AttentionVariant::for_profile(gpu.profile()))
+        Self::with_variant(gpu, head_dim, AttentionVariant::for_gpu(gpu))
     }
 
-    /// A given variant (both run everywhere; tests force each). Panics on a head_dim
+    /// A given variant (tests force each; Subgroups is refused with
+    /// `GpuError::Unsupported` where [`AttentionVariant::runs_on`] says no). Panics on a head_dim
     /// the kernel does not hold: the model's config fixes it, so that is a program error.
     pub fn with_variant(gpu: &Gpu, head_dim: u32, variant: AttentionVariant) -> Result<Self, GpuError> {
         let constants = HEAD_DIMS
@@ -105,7 +128,8 @@ impl Attention {
             .unwrap_or_else(|| panic!("attention: head_dim {head_dim} is not one of 16, 32, 48, 64"))
             .1;
         let entry = variant.entry();
-        let shader = Shader::with_variants(gpu, FILE, &[Variant { label: entry, entry, constants }])?;
+        let shader =
+            Shader::with_variants(gpu, variant.file(), &[Variant { label: entry, entry, constants }])?;
         Ok(Attention { shader, variant, head_dim })
     }
 
@@ -168,6 +192,12 @@ impl Attention {
                 let groups = groups.map(|g| g as u32);
                 self.shader.dispatch_workgroups(gpu, pass, entry, &bindings, groups);
             }
+            AttentionVariant::Subgroups => {
+                let subgroups = batches as u64
+                    * heads as u64
+                    * (tokens as u64).div_ceil(QUERIES).div_ceil(SUBGROUP_LANES);
+                self.shader.dispatch(gpu, pass, entry, &bindings, subgroups * SUBGROUP_LANES);
+            }
         }
         Ok(())
     }
@@ -227,13 +257,23 @@ mod tests {
         );
     }
 
-    /// Frame attention shapes off every block edge: N = 97 (not a multiple of 16, 64, or
-    /// the 32-key tile; odd, so the last key pair has one key), 3 sequences, 2 heads of
+    /// Every variant this device runs (Subgroups on lavapipe, where CI runs).
+    fn variants() -> Vec<AttentionVariant> {
+        let gpu = test_scenes::gpu();
+        let runs: Vec<AttentionVariant> =
+            AttentionVariant::ALL.into_iter().filter(|v| v.runs_on(gpu)).collect();
+        eprintln!("attention variants tested on {}: {runs:?}", gpu.report.name);
+        runs
+    }
+
+    /// Frame attention shapes off every block edge: N = 97 (not a multiple of 16, 64, the
+    /// 32-key tile or the 8 keys a subgroup loads at once; odd, so the last key pair has
+    /// one key; 7 query blocks, so one subgroup lane has none), 3 sequences, 2 heads of
     /// 32 (the test-sized model) and of 64 (base).
     #[test]
     fn frame_attention_matches_the_reference_on_awkward_sizes() {
         let gpu = test_scenes::gpu();
-        for variant in [AttentionVariant::Registers, AttentionVariant::Tiled] {
+        for variant in variants() {
             for head_dim in [32, 64] {
                 let kernel = Attention::with_variant(gpu, head_dim, variant).unwrap();
                 for spread in [1.0, 4.0] {
@@ -245,13 +285,16 @@ mod tests {
     }
 
     /// Global attention: one sequence of 3 views' tokens (291 = 3·97, not a multiple of
-    /// any tile), and the other head sizes the kernel holds.
+    /// any tile), more (sequence, head) pairs than one workgroup of 8 subgroups holds
+    /// (3·4 heads of 150 tokens: 24 subgroups; 150 = 18·8 + 6 ends on a whole pair), and
+    /// the other head sizes the kernel holds.
     #[test]
     fn global_attention_and_every_head_size_match_the_reference() {
         let gpu = test_scenes::gpu();
-        for variant in [AttentionVariant::Registers, AttentionVariant::Tiled] {
+        for variant in variants() {
             let kernel = Attention::with_variant(gpu, 32, variant).unwrap();
             check(&kernel, AttentionShape { batches: 1, tokens: 291, heads: 2 }, 2.0);
+            check(&kernel, AttentionShape { batches: 3, tokens: 150, heads: 4 }, 2.0);
             for head_dim in [16, 48] {
                 let kernel = Attention::with_variant(gpu, head_dim, variant).unwrap();
                 check(&kernel, AttentionShape { batches: 2, tokens: 45, heads: 3 }, 2.0);

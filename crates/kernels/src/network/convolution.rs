@@ -4,18 +4,21 @@
 //!
 //! Weights are packed once at load ([`Convolution::pack_conv2d`],
 //! [`Convolution::pack_conv_transpose2d`] from PyTorch layouts) into the GEMM layout
-//! both variants read. The variant follows the adapter ([`ConvVariant::for_profile`]).
+//! every variant reads. The variant follows the adapter ([`ConvVariant::for_gpu`]).
 
 use crate::Shader;
 use bytemuck::{Pod, Zeroable};
 use s2smvs_runtime::{Gpu, GpuError, KernelProfile, Tensor};
 
-const FILE: &str = "convolution.wgsl";
 const WORKGROUP: u64 = crate::shader::WORKGROUP;
 // Mirrors of the WGSL constants that shape the dispatch.
 const BLOCK_VECS: u64 = 4;
+const SUBGROUP_VECS: u64 = 8;
 const BLOCK_PIXELS: u64 = 8;
 const TILE: u64 = 64;
+/// vec4 after the packed weights: the widest channel block (conv2d_subgroups') reads
+/// up to this far past the last row.
+const SLACK_VECS: u64 = SUBGROUP_VECS;
 
 const HAS_BIAS: u32 = 1;
 const RELU_INPUT: u32 = 2;
@@ -69,13 +72,33 @@ pub enum ConvVariant {
     RegisterBlocked,
     /// 64 x 64 output tiles staged through workgroup memory: real GPUs.
     WorkgroupTiled,
+    /// RegisterBlocked with 32-channel blocks whose weights each lane of an 8-lane
+    /// subgroup loads one vec4 of and broadcasts: CPU rasterisers with subgroups.
+    Subgroups,
 }
 
 impl ConvVariant {
-    pub fn for_profile(profile: KernelProfile) -> Self {
-        match profile {
+    pub const ALL: [ConvVariant; 3] =
+        [ConvVariant::RegisterBlocked, ConvVariant::WorkgroupTiled, ConvVariant::Subgroups];
+
+    /// The fastest variant that runs on `gpu`.
+    pub fn for_gpu(gpu: &Gpu) -> Self {
+        match gpu.profile() {
+            KernelProfile::Cpu if ConvVariant::Subgroups.runs_on(gpu) => ConvVariant::Subgroups,
             KernelProfile::Cpu => ConvVariant::RegisterBlocked,
             KernelProfile::Gpu => ConvVariant::WorkgroupTiled,
+        }
+    }
+
+    /// Whether the variant can run on `gpu` (Subgroups needs 8-lane subgroups).
+    pub fn runs_on(self, gpu: &Gpu) -> bool {
+        Shader::supported(gpu, self.file())
+    }
+
+    fn file(self) -> &'static str {
+        match self {
+            ConvVariant::RegisterBlocked | ConvVariant::WorkgroupTiled => "convolution.wgsl",
+            ConvVariant::Subgroups => "convolution_subgroups.wgsl",
         }
     }
 
@@ -83,6 +106,7 @@ impl ConvVariant {
         match self {
             ConvVariant::RegisterBlocked => "conv2d_blocked",
             ConvVariant::WorkgroupTiled => "conv2d_tiled",
+            ConvVariant::Subgroups => "conv2d_subgroups",
         }
     }
 
@@ -92,6 +116,9 @@ impl ConvVariant {
         let (pixel_tiles, channel_tiles) = match self {
             ConvVariant::RegisterBlocked => {
                 (pixels.div_ceil(WORKGROUP * BLOCK_PIXELS), (p.channel_vecs as u64).div_ceil(BLOCK_VECS))
+            }
+            ConvVariant::Subgroups => {
+                (pixels.div_ceil(WORKGROUP * BLOCK_PIXELS), (p.channel_vecs as u64).div_ceil(SUBGROUP_VECS))
             }
             ConvVariant::WorkgroupTiled => (pixels.div_ceil(TILE), (p.out_channels as u64).div_ceil(TILE)),
         };
@@ -170,13 +197,14 @@ pub struct Convolution {
 impl Convolution {
     /// The variant suited to the adapter.
     pub fn new(gpu: &Gpu) -> Result<Self, GpuError> {
-        Self::with_variant(gpu, ConvVariant::for_profile(gpu.profile()))
+        Self::with_variant(gpu, ConvVariant::for_gpu(gpu))
     }
 
-    /// A given variant whatever the adapter (tests run both on lavapipe).
+    /// A given variant whatever the adapter's profile (tests run each on lavapipe);
+    /// Subgroups is refused (`GpuError::Unsupported`) where [`ConvVariant::runs_on`] says no.
     pub fn with_variant(gpu: &Gpu, variant: ConvVariant) -> Result<Self, GpuError> {
         Ok(Convolution {
-            shader: Shader::new(gpu, FILE, &["pack_weights", variant.entry()])?,
+            shader: Shader::new(gpu, variant.file(), &["pack_weights", variant.entry()])?,
             variant,
             unbound: gpu.zeros("convolution: unbound", 4)?,
         })
@@ -203,7 +231,7 @@ impl Convolution {
         );
         let rows = p.slices as u64 * p.taps as u64 * p.in_channels as u64;
         let vecs = rows * p.channel_vecs as u64;
-        let tensor = gpu.zeros(&format!("{} (packed)", source.name), (vecs + BLOCK_VECS) * 16)?;
+        let tensor = gpu.zeros(&format!("{} (packed)", source.name), (vecs + SLACK_VECS) * 16)?;
         let params = gpu.uniform("pack_weights", &p);
         let bindings = [(6, params.as_entire_binding()), (7, source.binding()), (8, tensor.binding())];
         self.shader.dispatch(gpu, pass, "pack_weights", &bindings, vecs);
@@ -401,7 +429,13 @@ mod tests {
     use s2smvs_network::Tensor as HostTensor;
     use s2smvs_reference::network::{add, conv2d, conv_transpose2d, image_to_tokens, relu};
 
-    const VARIANTS: [ConvVariant; 2] = [ConvVariant::RegisterBlocked, ConvVariant::WorkgroupTiled];
+    /// Every variant this device runs (Subgroups on lavapipe, where CI runs).
+    fn variants() -> Vec<ConvVariant> {
+        let gpu = test_scenes::gpu();
+        let runs: Vec<ConvVariant> = ConvVariant::ALL.into_iter().filter(|v| v.runs_on(gpu)).collect();
+        eprintln!("convolution variants tested on {}: {runs:?}", gpu.report.name);
+        runs
+    }
 
     struct Case {
         batch: usize,
@@ -547,9 +581,9 @@ mod tests {
     }
 
     #[test]
-    fn conv2d_matches_the_reference_in_both_variants() {
+    fn conv2d_matches_the_reference_in_every_variant() {
         let gpu = test_scenes::gpu();
-        for variant in VARIANTS {
+        for variant in variants() {
             let kernel = Convolution::with_variant(gpu, variant).unwrap();
             for (i, case) in cases().iter().enumerate() {
                 let seed = 100 * i as u64;
@@ -628,9 +662,9 @@ mod tests {
     }
 
     #[test]
-    fn conv_transpose2d_matches_the_reference_in_both_variants() {
+    fn conv_transpose2d_matches_the_reference_in_every_variant() {
         let gpu = test_scenes::gpu();
-        for variant in VARIANTS {
+        for variant in variants() {
             let kernel = Convolution::with_variant(gpu, variant).unwrap();
             // DPT's 4/4 and 2/2 up-samplers with B = 3, odd sides, Cout past one 64 tile.
             for (k, batch, cin, cout, h, w) in

@@ -6,10 +6,11 @@
 //! be row ranges of larger tensors ([`RowOffsets`], [`Matmul::encode_at`]): layers whose
 //! intermediates would exceed a storage binding run over chunks of rows that way.
 //!
-//! Two variants compute the same product, picked per adapter by [`MatmulVariant::for_profile`]:
-//! [`MatmulVariant::Registers`] on CPU rasterisers (lavapipe: 32x16 outputs per invocation,
-//! no workgroup memory) and [`MatmulVariant::Tiled`] on GPUs (64x64 workgroup tiles staged
-//! through workgroup memory).
+//! Three variants compute the same product, picked per adapter by [`MatmulVariant::for_gpu`]:
+//! on CPU rasterisers (lavapipe) [`MatmulVariant::Subgroups`] where the device has
+//! subgroups of 8 lanes (64x64 blocks per subgroup, rows of X shared by broadcast), else
+//! [`MatmulVariant::Registers`] (32x16 outputs per invocation); on GPUs
+//! [`MatmulVariant::Tiled`] (64x64 workgroup tiles staged through workgroup memory).
 //!
 //! [`ShapeError`] and [`seconds_per_run`] serve the attention, normalization and
 //! elementwise bindings too.
@@ -18,11 +19,12 @@ use crate::Shader;
 use bytemuck::{Pod, Zeroable};
 use s2smvs_runtime::{Gpu, GpuError, KernelProfile, Tensor};
 
-const FILE: &str = "matmul.wgsl";
 // Mirrors of the WGSL constants that shape the dispatch.
 const BLOCK_ROWS: u64 = 32;
 const BLOCK_COLS: u64 = 16;
 const TILE: u64 = 64;
+const SUBGROUP_LANES: u64 = 8;
+const SUBGROUP_BLOCK: u64 = 64;
 
 const EPILOGUE_BIAS: u32 = 1;
 const EPILOGUE_GELU: u32 = 2;
@@ -100,13 +102,34 @@ pub enum MatmulVariant {
     Registers,
     /// 64x64 tiles per 16x16-thread workgroup, `K` staged through workgroup memory.
     Tiled,
+    /// One 64x64 block per subgroup of 8 lanes (CPU rasterisers with subgroups): each
+    /// lane loads 8 of the block's rows of `X` and broadcasts them to the others, so
+    /// each row is loaded once per subgroup rather than once per lane.
+    Subgroups,
 }
 
 impl MatmulVariant {
-    pub fn for_profile(profile: KernelProfile) -> Self {
-        match profile {
+    pub const ALL: [MatmulVariant; 3] =
+        [MatmulVariant::Registers, MatmulVariant::Tiled, MatmulVariant::Subgroups];
+
+    /// The fastest variant that runs on `gpu`.
+    pub fn for_gpu(gpu: &Gpu) -> Self {
+        match gpu.profile() {
+            KernelProfile::Cpu if MatmulVariant::Subgroups.runs_on(gpu) => MatmulVariant::Subgroups,
             KernelProfile::Cpu => MatmulVariant::Registers,
             KernelProfile::Gpu => MatmulVariant::Tiled,
+        }
+    }
+
+    /// Whether the variant can run on `gpu` (Subgroups needs 8-lane subgroups).
+    pub fn runs_on(self, gpu: &Gpu) -> bool {
+        Shader::supported(gpu, self.file())
+    }
+
+    fn file(self) -> &'static str {
+        match self {
+            MatmulVariant::Registers | MatmulVariant::Tiled => "matmul.wgsl",
+            MatmulVariant::Subgroups => "matmul_subgroups.wgsl",
         }
     }
 
@@ -114,6 +137,7 @@ impl MatmulVariant {
         match self {
             MatmulVariant::Registers => "matmul_registers",
             MatmulVariant::Tiled => "matmul_tiled",
+            MatmulVariant::Subgroups => "matmul_subgroups",
         }
     }
 }
@@ -176,13 +200,14 @@ pub struct Matmul {
 impl Matmul {
     /// The variant that suits the adapter.
     pub fn new(gpu: &Gpu) -> Result<Self, GpuError> {
-        Self::with_variant(gpu, MatmulVariant::for_profile(gpu.profile()))
+        Self::with_variant(gpu, MatmulVariant::for_gpu(gpu))
     }
 
-    /// A given variant, whatever the adapter (both run everywhere; tests force each).
+    /// A given variant, whatever the adapter's profile (tests force each); Subgroups is
+    /// refused (`GpuError::Unsupported`) where [`MatmulVariant::runs_on`] says no.
     pub fn with_variant(gpu: &Gpu, variant: MatmulVariant) -> Result<Self, GpuError> {
         Ok(Matmul {
-            shader: Shader::new(gpu, FILE, &[variant.entry()])?,
+            shader: Shader::new(gpu, variant.file(), &[variant.entry()])?,
             variant,
             unused: gpu.zeros("matmul unused", 16)?,
         })
@@ -305,6 +330,10 @@ impl Matmul {
                 let groups = [tiles[0] as u32, tiles[1] as u32, 1];
                 self.shader.dispatch_workgroups(gpu, pass, entry, &bindings, groups);
             }
+            MatmulVariant::Subgroups => {
+                let blocks = m.div_ceil(SUBGROUP_BLOCK) * n.div_ceil(SUBGROUP_BLOCK);
+                self.shader.dispatch(gpu, pass, entry, &bindings, blocks * SUBGROUP_LANES);
+            }
         }
         Ok(())
     }
@@ -377,15 +406,19 @@ pub(crate) mod tests {
         gpu.read::<f32>(&y).unwrap()
     }
 
-    fn kernels() -> [Matmul; 2] {
+    /// Every variant this device runs (Subgroups on lavapipe, where CI runs).
+    fn kernels() -> Vec<Matmul> {
         let gpu = test_scenes::gpu();
-        [MatmulVariant::Registers, MatmulVariant::Tiled].map(|v| Matmul::with_variant(gpu, v).unwrap())
+        let runs: Vec<MatmulVariant> = MatmulVariant::ALL.into_iter().filter(|v| v.runs_on(gpu)).collect();
+        eprintln!("matmul variants tested on {}: {runs:?}", gpu.report.name);
+        runs.into_iter().map(|v| Matmul::with_variant(gpu, v).unwrap()).collect()
     }
 
-    /// Sizes that cross every block, tile and workgroup edge of both variants (M = 77 is
-    /// not a multiple of the 32 block rows or 64 tile rows, N = 130 not of 16 or 64, K = 68
-    /// not of the 16-deep K stage), a single output, and more blocks than one workgroup
-    /// of 64 threads covers.
+    /// Sizes that cross every block, tile and workgroup edge of every variant (M = 77 is
+    /// not a multiple of the 32 block rows or the 64 tile and subgroup-block rows, N = 130
+    /// not of 16 or 64, so some subgroup lanes hold only columns past the end, K = 68 not
+    /// of the 16-deep K stage), a single output, and more blocks than one workgroup covers
+    /// (290x65: 100 register blocks, 10 subgroup blocks of 8 lanes).
     #[test]
     fn every_epilogue_matches_the_reference_on_awkward_sizes() {
         for kernel in kernels() {

@@ -1,0 +1,108 @@
+// convolution_subgroups.wgsl — convolution.wgsl's conv2d (and transposed-conv slices) for
+// CPU rasterisers whose subgroups are SUBGROUP_LANES = 8 lanes (lavapipe at 256 bits).
+// convolution.wgsl is compiled in front of this file: the same Params, bindings, packed
+// weights, pixel quads and epilogue; a module of its own because subgroup builtins do
+// not validate on a device without subgroups.
+//
+// Why subgroups: in conv2d_blocked every invocation of a workgroup works on the same
+// block of output channels and loads the same weight vec4 itself, and on lavapipe each
+// storage load is a scalar loop over the SIMD lanes. Here each invocation accumulates
+// BLOCK_PIXELS = 8 pixels (conv2d_blocked's two quads) x SUBGROUP_VECS·4 = 32 output
+// channels; per input channel and tap each lane loads one of the block's 8 weight vec4
+// and subgroupBroadcast (a register shuffle) hands all 8 to every lane: 8 input values
+// and 1 vec4 loaded per lane for 256 multiply-adds, against 8 values and 4 vec4 for 128.
+//
+// Bindings: those of convolution.wgsl. Dispatch: as conv2d_blocked, with channel blocks
+// of 32: one workgroup of 64 per (slice, 512-pixel tile, channel block), channel block
+// fastest, folded past 65535. The host picks this variant only where the device has
+// subgroups of exactly 8 lanes.
+
+const SUBGROUP_VECS: u32 = 8u;
+
+// The block's weights for one input channel and tap, as two mat4 of 4 channel vec4 each
+// (lanes 0-3 and 4-7 hold them); subgroupBroadcast takes constant lanes.
+fn weights_of_lanes_0_to_3(v: vec4<f32>) -> mat4x4<f32> {
+    return mat4x4<f32>(subgroupBroadcast(v, 0u), subgroupBroadcast(v, 1u), subgroupBroadcast(v, 2u),
+                       subgroupBroadcast(v, 3u));
+}
+
+fn weights_of_lanes_4_to_7(v: vec4<f32>) -> mat4x4<f32> {
+    return mat4x4<f32>(subgroupBroadcast(v, 4u), subgroupBroadcast(v, 5u), subgroupBroadcast(v, 6u),
+                       subgroupBroadcast(v, 7u));
+}
+
+// acc + w·s as fma per column (`acc += w * s` would round the product separately).
+fn mad(acc: mat4x4<f32>, w: mat4x4<f32>, s: f32) -> mat4x4<f32> {
+    return mat4x4<f32>(fma(w[0], vec4(s), acc[0]), fma(w[1], vec4(s), acc[1]), fma(w[2], vec4(s), acc[2]),
+                       fma(w[3], vec4(s), acc[3]));
+}
+
+// 16 output channels of a quad's four pixels.
+struct QuadSums {
+    p0: mat4x4<f32>,
+    p1: mat4x4<f32>,
+    p2: mat4x4<f32>,
+    p3: mat4x4<f32>,
+}
+
+fn quad_step(acc: QuadSums, w: mat4x4<f32>, v: vec4<f32>) -> QuadSums {
+    return QuadSums(mad(acc.p0, w, v.x), mad(acc.p1, w, v.y), mad(acc.p2, w, v.z), mad(acc.p3, w, v.w));
+}
+
+fn quad_sums_store(q: Quad, slice: u32, channel0: u32, sums: QuadSums) {
+    quad_store(q, 0u, slice, channel0, sums.p0);
+    quad_store(q, 1u, slice, channel0, sums.p1);
+    quad_store(q, 2u, slice, channel0, sums.p2);
+    quad_store(q, 3u, slice, channel0, sums.p3);
+}
+
+@compute @workgroup_size(WORKGROUP)
+fn conv2d_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
+                    @builtin(num_workgroups) groups: vec3<u32>,
+                    @builtin(subgroup_invocation_id) lane: u32) {
+    let group = wid.x + wid.y * groups.x;
+    let channel_blocks = (params.channel_vecs + SUBGROUP_VECS - 1u) / SUBGROUP_VECS;
+    let tile_pixels = WORKGROUP * BLOCK_PIXELS;
+    let grid_pixels = params.batch * params.grid_height * params.grid_width;
+    let pixel_tiles = (grid_pixels + tile_pixels - 1u) / tile_pixels;
+    let channel_block = group % channel_blocks;
+    let tile = (group / channel_blocks) % pixel_tiles;
+    let slice = group / (channel_blocks * pixel_tiles);
+    // The same for the whole workgroup: no subgroup is split.
+    if (slice >= params.slices) {
+        return;
+    }
+    let qa = quad(tile * tile_pixels + lid.x);
+    let qb = quad(tile * tile_pixels + 4u * WORKGROUP + lid.x);
+    let in_plane = params.in_height * params.in_width;
+    let relu_in = has(RELU_INPUT);
+    // Channels 0-15 (`lo`) and 16-31 (`hi`) of the block, for quads a and b.
+    var lo_a: QuadSums; var lo_b: QuadSums; var hi_a: QuadSums; var hi_b: QuadSums;
+    for (var ky = 0u; ky < params.kernel; ky++) {
+        for (var kx = 0u; kx < params.kernel; kx++) {
+            let ta = quad_tap(qa, ky, kx);
+            let tb = quad_tap(qb, ky, kx);
+            let tap_row = ((slice * params.kernel + ky) * params.kernel + kx) * params.in_channels;
+            // Past the block's last channel vec4 the lanes read the next row (or the
+            // buffer's slack): accumulators that are never stored.
+            var row = tap_row * params.channel_vecs + channel_block * SUBGROUP_VECS + lane;
+            for (var ci = 0u; ci < params.in_channels; ci++) {
+                let a = quad_values(ta, ci * in_plane, relu_in);
+                let b = quad_values(tb, ci * in_plane, relu_in);
+                let mine = weights[row];
+                let w_lo = weights_of_lanes_0_to_3(mine);
+                let w_hi = weights_of_lanes_4_to_7(mine);
+                lo_a = quad_step(lo_a, w_lo, a);
+                lo_b = quad_step(lo_b, w_lo, b);
+                hi_a = quad_step(hi_a, w_hi, a);
+                hi_b = quad_step(hi_b, w_hi, b);
+                row += params.channel_vecs;
+            }
+        }
+    }
+    let channel0 = channel_block * SUBGROUP_VECS * 4u;
+    quad_sums_store(qa, slice, channel0, lo_a);
+    quad_sums_store(qb, slice, channel0, lo_b);
+    quad_sums_store(qa, slice, channel0 + 16u, hi_a);
+    quad_sums_store(qb, slice, channel0 + 16u, hi_b);
+}

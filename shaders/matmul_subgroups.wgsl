@@ -1,0 +1,119 @@
+// matmul_subgroups.wgsl — matmul.wgsl's Linear layer Y = X·Wᵀ + b with its epilogues, for
+// CPU rasterisers whose subgroups are SUBGROUP_LANES = 8 lanes (lavapipe at 256 bits).
+// matmul.wgsl is compiled in front of this file: the same Params, bindings, epilogue and
+// helpers; only the division of the work differs. It is a module of its own because a
+// module that uses subgroup builtins does not validate on a device without the subgroup
+// feature, where matmul.wgsl's variants must still run.
+//
+// Why subgroups: on lavapipe a subgroup is the SIMD lanes of one CPU thread, and every
+// load from a storage buffer is a scalar loop over those lanes. In matmul_registers the
+// lanes that share rows of X each load them again. Here the 8 lanes of a subgroup share
+// one 64-row block of X: each lane loads 8 of its rows, and subgroupBroadcast (a
+// register shuffle, not a load) hands every row to every lane; each lane loads its own
+// 8 rows of W. Per K-quad a subgroup loads 64 + 64 vec4 for 8·64·8·4 multiply-adds, where
+// matmul_registers loads 8·48 vec4 for 8·32·16·4.
+//
+// Bindings: those of matmul.wgsl. Dispatch: one subgroup per 64x64 block of Y (lane l
+// takes columns 8l … 8l + 7 of the block), blocks folded 1D over whole workgroups:
+// ceil(ceil(M/64)·ceil(N/64)·8 / 64) workgroups of 64. The host picks this variant only
+// where the device has subgroups of exactly 8 lanes, consecutive in the workgroup.
+
+const SUBGROUP_LANES: u32 = 8u;
+const SUBGROUP_ROWS: u32 = 64u;
+const LANE_COLS: u32 = 8u;
+
+// 4 rows x 8 columns of Y (or W's 8 rows at one K-quad): two quads side by side.
+struct Pair {
+    q0: mat4x4<f32>,
+    q1: mat4x4<f32>,
+}
+
+// 16 rows x 8 columns of Y.
+struct Rows16 {
+    p0: Pair,
+    p1: Pair,
+    p2: Pair,
+    p3: Pair,
+}
+
+// 16 rows of X at one K-quad as four transposed quads (x_quad's layout).
+struct Quads16 {
+    x0: mat4x4<f32>,
+    x1: mat4x4<f32>,
+    x2: mat4x4<f32>,
+    x3: mat4x4<f32>,
+}
+
+// subgroupBroadcast takes a constant lane, hence one function per half of the lanes.
+fn lanes_0_to_3(v: vec4<f32>) -> mat4x4<f32> {
+    return transpose(mat4x4<f32>(subgroupBroadcast(v, 0u), subgroupBroadcast(v, 1u),
+                                 subgroupBroadcast(v, 2u), subgroupBroadcast(v, 3u)));
+}
+
+fn lanes_4_to_7(v: vec4<f32>) -> mat4x4<f32> {
+    return transpose(mat4x4<f32>(subgroupBroadcast(v, 4u), subgroupBroadcast(v, 5u),
+                                 subgroupBroadcast(v, 6u), subgroupBroadcast(v, 7u)));
+}
+
+// Rows 16g … 16g + 15 of the block from what the lanes loaded: lane l holds row 16g + l
+// in `low` and row 16g + 8 + l in `high`.
+fn shared_rows(low: vec4<f32>, high: vec4<f32>) -> Quads16 {
+    return Quads16(lanes_0_to_3(low), lanes_4_to_7(low), lanes_0_to_3(high), lanes_4_to_7(high));
+}
+
+fn pair_step(acc: Pair, xt: mat4x4<f32>, w: Pair) -> Pair {
+    return Pair(mac(acc.q0, xt, w.q0), mac(acc.q1, xt, w.q1));
+}
+
+fn rows16_step(acc: Rows16, x: Quads16, w: Pair) -> Rows16 {
+    return Rows16(pair_step(acc.p0, x.x0, w), pair_step(acc.p1, x.x1, w), pair_step(acc.p2, x.x2, w),
+                  pair_step(acc.p3, x.x3, w));
+}
+
+fn store_pair(row: u32, col: u32, acc: Pair) {
+    store_quad(row, col, acc.q0);
+    store_quad(row, col + 4u, acc.q1);
+}
+
+fn store_rows16(row: u32, col: u32, acc: Rows16) {
+    store_pair(row, col, acc.p0);
+    store_pair(row + 4u, col, acc.p1);
+    store_pair(row + 8u, col, acc.p2);
+    store_pair(row + 12u, col, acc.p3);
+}
+
+@compute @workgroup_size(WORKGROUP)
+fn matmul_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
+                    @builtin(num_workgroups) groups: vec3<u32>,
+                    @builtin(subgroup_invocation_id) lane: u32) {
+    let subgroup = thread_index(wid, lid, groups) / SUBGROUP_LANES;
+    // Neighbouring subgroups take neighbouring blocks of one block row: the same rows of
+    // X. Subgroups past the last block compute a clamped copy of it and store nothing;
+    // every lane runs every broadcast, so no lane may leave early.
+    let blocks_n = (params.cols + SUBGROUP_LANES * LANE_COLS - 1u) / (SUBGROUP_LANES * LANE_COLS);
+    let row = (subgroup / blocks_n) * SUBGROUP_ROWS;
+    let col = (subgroup % blocks_n) * SUBGROUP_LANES * LANE_COLS + lane * LANE_COLS;
+    let m = params.rows;
+    let n = params.cols;
+    let k4 = params.inner / 4u;
+    let w0 = quad_offsets(col, n, k4);
+    let w1 = quad_offsets(col + 4u, n, k4);
+    // This lane's rows of the block: row + lane + 8t for t = 0 … 7 (clamped like x_quad's).
+    let steps = vec4(0u, 8u, 16u, 24u);
+    let last = vec4(m - 1u);
+    let xs = vec4(params.x_row * k4);
+    let lo = xs + min(vec4(row + lane) + steps, last) * k4;
+    let hi = xs + min(vec4(row + lane + 32u) + steps, last) * k4;
+    var a0: Rows16; var a1: Rows16; var a2: Rows16; var a3: Rows16;
+    for (var k = 0u; k < k4; k++) {
+        let wk = Pair(w_quad(w0, k), w_quad(w1, k));
+        a0 = rows16_step(a0, shared_rows(x[lo.x + k], x[lo.y + k]), wk);
+        a1 = rows16_step(a1, shared_rows(x[lo.z + k], x[lo.w + k]), wk);
+        a2 = rows16_step(a2, shared_rows(x[hi.x + k], x[hi.y + k]), wk);
+        a3 = rows16_step(a3, shared_rows(x[hi.z + k], x[hi.w + k]), wk);
+    }
+    store_rows16(row, col, a0);
+    store_rows16(row + 16u, col, a1);
+    store_rows16(row + 32u, col, a2);
+    store_rows16(row + 48u, col, a3);
+}
