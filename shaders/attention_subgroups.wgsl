@@ -9,7 +9,11 @@
 // is a scalar loop over the lanes. Here the 8 lanes of a subgroup serve 8 neighbouring
 // blocks of QUERIES queries of one (sequence, head); for every 8 keys each lane loads
 // one key and its value, and subgroupBroadcast (a register shuffle) hands them to all
-// lanes: a key is loaded once per subgroup instead of once per lane.
+// lanes: a key is loaded once per subgroup instead of once per lane. The online softmax
+// takes four keys per step (attention.wgsl's takes two), so each query's accumulator is
+// rescaled, loaded and stored once per four keys. Measured on lavapipe at ViT-B shapes:
+// four keys per step ~15% faster than two, eight slower; 16 queries per lane faster
+// than 8.
 //
 // Bindings: those of attention.wgsl. Dispatch: one subgroup per (sequence, head, 8 query
 // blocks), folded 1D over whole workgroups:
@@ -51,20 +55,60 @@ struct Queries {
     g3: QueryGroup,
 }
 
-// Keys j0 + t and j0 + t + 1 (held by lanes t and t + 1, `t` a constant) for all 16
+// acc·c + Σ_i p_i·v_i over four keys, column by column.
+fn blend4(acc: mat4x4<f32>, c: f32, p: vec4<f32>, v0: mat4x4<f32>, v1: mat4x4<f32>, v2: mat4x4<f32>,
+          v3: mat4x4<f32>) -> mat4x4<f32> {
+    var r: mat4x4<f32>;
+    for (var j = 0; j < 4; j++) {
+        r[j] = fma(vec4(p.w), v3[j], fma(vec4(p.z), v2[j], fma(vec4(p.y), v1[j], fma(vec4(p.x), v0[j], acc[j] * c))));
+    }
+    return r;
+}
+
+// Four keys and values, held by lanes t … t + 3.
+struct Keys4 {
+    k0: Head, k1: Head, k2: Head, k3: Head,
+    v0: Head, v1: Head, v2: Head, v3: Head,
+}
+
+// attention.wgsl's online-softmax step over four keys instead of two: one rescale of the
+// accumulator, and one load and store of it, per four keys. Keys not `valid` (past the
+// sequence) score NONE and weigh exactly 0.
+fn attend4(query: Query, keys: Keys4, valid: vec4<bool>) -> Query {
+    let scores = vec4(head_dot(query.q, keys.k0), head_dot(query.q, keys.k1), head_dot(query.q, keys.k2),
+                      head_dot(query.q, keys.k3));
+    let s = select(vec4(NONE), scores, valid);
+    let m = query.running.x;
+    let top = max(m, max(max(s.x, s.y), max(s.z, s.w)));
+    let c = exp(m - top);
+    let p = exp(s - vec4(top));
+    var next = query;
+    next.running = vec2(top, fma(query.running.y, c, (p.x + p.y) + (p.z + p.w)));
+    next.acc.part0 = blend4(query.acc.part0, c, p, keys.v0.part0, keys.v1.part0, keys.v2.part0, keys.v3.part0);
+    if (HEAD_DIM > 16u) { next.acc.part1 = blend4(query.acc.part1, c, p, keys.v0.part1, keys.v1.part1, keys.v2.part1, keys.v3.part1); }
+    if (HEAD_DIM > 32u) { next.acc.part2 = blend4(query.acc.part2, c, p, keys.v0.part2, keys.v1.part2, keys.v2.part2, keys.v3.part2); }
+    if (HEAD_DIM > 48u) { next.acc.part3 = blend4(query.acc.part3, c, p, keys.v0.part3, keys.v1.part3, keys.v2.part3, keys.v3.part3); }
+    return next;
+}
+
+fn attend4_group(g: QueryGroup, keys: Keys4, valid: vec4<bool>) -> QueryGroup {
+    return QueryGroup(attend4(g.a, keys, valid), attend4(g.b, keys, valid), attend4(g.c, keys, valid),
+                      attend4(g.d, keys, valid));
+}
+
+// Keys j0 + t … j0 + t + 3 (held by lanes t … t + 3, `t` a constant) for all 16
 // queries; keys past the sequence are left out. `j0 + t < n` is the same on every lane,
 // so the branch keeps the subgroup together.
-fn attend_pair(qs: Queries, keys: Head, values: Head, t: u32, j0: u32, n: u32) -> Queries {
+fn attend_quad(qs: Queries, keys: Head, values: Head, t: u32, j0: u32, n: u32) -> Queries {
     if (j0 + t >= n) {
         return qs;
     }
-    let second = j0 + t + 1u < n;
-    let k0 = head_from(keys, t);
-    let v0 = head_from(values, t);
-    let k1 = head_from(keys, t + 1u);
-    let v1 = head_from(values, t + 1u);
-    return Queries(attend_group(qs.g0, k0, v0, k1, v1, second), attend_group(qs.g1, k0, v0, k1, v1, second),
-                   attend_group(qs.g2, k0, v0, k1, v1, second), attend_group(qs.g3, k0, v0, k1, v1, second));
+    let valid = vec4(j0 + t) + vec4(0u, 1u, 2u, 3u) < vec4(n);
+    let k = Keys4(head_from(keys, t), head_from(keys, t + 1u), head_from(keys, t + 2u), head_from(keys, t + 3u),
+                  head_from(values, t), head_from(values, t + 1u), head_from(values, t + 2u),
+                  head_from(values, t + 3u));
+    return Queries(attend4_group(qs.g0, k, valid), attend4_group(qs.g1, k, valid), attend4_group(qs.g2, k, valid),
+                   attend4_group(qs.g3, k, valid));
 }
 
 @compute @workgroup_size(WORKGROUP)
@@ -89,10 +133,8 @@ fn attention_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_inv
         let key = head_offset(first + min(j0 + lane, n - 1u), head);
         let keys = load_head(K, key);
         let values = load_head(V, key);
-        qs = attend_pair(qs, keys, values, 0u, j0, n);
-        qs = attend_pair(qs, keys, values, 2u, j0, n);
-        qs = attend_pair(qs, keys, values, 4u, j0, n);
-        qs = attend_pair(qs, keys, values, 6u, j0, n);
+        qs = attend_quad(qs, keys, values, 0u, j0, n);
+        qs = attend_quad(qs, keys, values, 4u, j0, n);
     }
     if (stores) {
         finish_group(first, token, head, qs.g0);

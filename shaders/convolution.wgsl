@@ -16,7 +16,7 @@
 // residual is read in the output's layout.
 //
 // Packed weights: W_s as rows r = (ky·k + kx)·Cin + ci of ceil(Cout/4) vec4 (output
-// channels, zero-padded to 4), slices one after another, plus 8 vec4 of slack at the end
+// channels, zero-padded to 4), slices one after another, plus 16 vec4 of slack at the end
 // (the widest channel block's, conv2d_subgroups': blocked reads past the last channel
 // stay inside the buffer; they only feed accumulators that are never stored). pack_weights builds them from PyTorch layouts:
 // src = co·out_stride + ci·in_stride + tap·tap_stride + s·slice_stride, which covers

@@ -7,20 +7,21 @@
 // Why subgroups: in conv2d_blocked every invocation of a workgroup works on the same
 // block of output channels and loads the same weight vec4 itself, and on lavapipe each
 // storage load is a scalar loop over the SIMD lanes. Here each invocation accumulates
-// BLOCK_PIXELS = 8 pixels (conv2d_blocked's two quads) x SUBGROUP_VECS·4 = 32 output
-// channels; per input channel and tap each lane loads one of the block's 8 weight vec4
-// and subgroupBroadcast (a register shuffle) hands all 8 to every lane: 8 input values
-// and 1 vec4 loaded per lane for 256 multiply-adds, against 8 values and 4 vec4 for 128.
+// BLOCK_PIXELS = 8 pixels (conv2d_blocked's two quads) x SUBGROUP_VECS·4 = 64 output
+// channels; per input channel and tap each lane loads two of the block's 16 weight vec4
+// and subgroupBroadcast (a register shuffle) hands all 16 to every lane: 8 input values
+// and 2 vec4 loaded per lane for 512 multiply-adds, against 8 values and 4 vec4 for 128.
+// (32 channels measured ~10% slower on the head's convolutions, 16 pixels slower still.)
 //
 // Bindings: those of convolution.wgsl. Dispatch: as conv2d_blocked, with channel blocks
-// of 32: one workgroup of 64 per (slice, 512-pixel tile, channel block), channel block
+// of 64: one workgroup of 64 per (slice, 512-pixel tile, channel block), channel block
 // fastest, folded past 65535. The host picks this variant only where the device has
 // subgroups of exactly 8 lanes.
 
-const SUBGROUP_VECS: u32 = 8u;
+const SUBGROUP_VECS: u32 = 16u;
 
-// The block's weights for one input channel and tap, as two mat4 of 4 channel vec4 each
-// (lanes 0-3 and 4-7 hold them); subgroupBroadcast takes constant lanes.
+// Four of the block's weight columns (channel vec4) for one input channel and tap, from
+// the vec4 lanes 0-3 or 4-7 loaded; subgroupBroadcast takes constant lanes.
 fn weights_of_lanes_0_to_3(v: vec4<f32>) -> mat4x4<f32> {
     return mat4x4<f32>(subgroupBroadcast(v, 0u), subgroupBroadcast(v, 1u), subgroupBroadcast(v, 2u),
                        subgroupBroadcast(v, 3u));
@@ -29,6 +30,20 @@ fn weights_of_lanes_0_to_3(v: vec4<f32>) -> mat4x4<f32> {
 fn weights_of_lanes_4_to_7(v: vec4<f32>) -> mat4x4<f32> {
     return mat4x4<f32>(subgroupBroadcast(v, 4u), subgroupBroadcast(v, 5u), subgroupBroadcast(v, 6u),
                        subgroupBroadcast(v, 7u));
+}
+
+// The block's 64 channels of weights for one input channel and tap: lane l loaded
+// channel vec4 l (`first`) and 8 + l (`second`).
+struct BlockWeights {
+    w0: mat4x4<f32>,
+    w1: mat4x4<f32>,
+    w2: mat4x4<f32>,
+    w3: mat4x4<f32>,
+}
+
+fn block_weights(first: vec4<f32>, second: vec4<f32>) -> BlockWeights {
+    return BlockWeights(weights_of_lanes_0_to_3(first), weights_of_lanes_4_to_7(first),
+                        weights_of_lanes_0_to_3(second), weights_of_lanes_4_to_7(second));
 }
 
 // acc + w·s as fma per column (`acc += w * s` would round the product separately).
@@ -49,11 +64,31 @@ fn quad_step(acc: QuadSums, w: mat4x4<f32>, v: vec4<f32>) -> QuadSums {
     return QuadSums(mad(acc.p0, w, v.x), mad(acc.p1, w, v.y), mad(acc.p2, w, v.z), mad(acc.p3, w, v.w));
 }
 
+// The block's 64 channels of a quad's four pixels.
+struct BlockSums {
+    c0: QuadSums,
+    c1: QuadSums,
+    c2: QuadSums,
+    c3: QuadSums,
+}
+
+fn block_step(acc: BlockSums, w: BlockWeights, v: vec4<f32>) -> BlockSums {
+    return BlockSums(quad_step(acc.c0, w.w0, v), quad_step(acc.c1, w.w1, v), quad_step(acc.c2, w.w2, v),
+                     quad_step(acc.c3, w.w3, v));
+}
+
 fn quad_sums_store(q: Quad, slice: u32, channel0: u32, sums: QuadSums) {
     quad_store(q, 0u, slice, channel0, sums.p0);
     quad_store(q, 1u, slice, channel0, sums.p1);
     quad_store(q, 2u, slice, channel0, sums.p2);
     quad_store(q, 3u, slice, channel0, sums.p3);
+}
+
+fn block_store(q: Quad, slice: u32, channel0: u32, sums: BlockSums) {
+    quad_sums_store(q, slice, channel0, sums.c0);
+    quad_sums_store(q, slice, channel0 + 16u, sums.c1);
+    quad_sums_store(q, slice, channel0 + 32u, sums.c2);
+    quad_sums_store(q, slice, channel0 + 48u, sums.c3);
 }
 
 @compute @workgroup_size(WORKGROUP)
@@ -76,8 +111,8 @@ fn conv2d_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
     let qb = quad(tile * tile_pixels + 4u * WORKGROUP + lid.x);
     let in_plane = params.in_height * params.in_width;
     let relu_in = has(RELU_INPUT);
-    // Channels 0-15 (`lo`) and 16-31 (`hi`) of the block, for quads a and b.
-    var lo_a: QuadSums; var lo_b: QuadSums; var hi_a: QuadSums; var hi_b: QuadSums;
+    var sums_a: BlockSums;
+    var sums_b: BlockSums;
     for (var ky = 0u; ky < params.kernel; ky++) {
         for (var kx = 0u; kx < params.kernel; kx++) {
             let ta = quad_tap(qa, ky, kx);
@@ -87,22 +122,14 @@ fn conv2d_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
             // buffer's slack): accumulators that are never stored.
             var row = tap_row * params.channel_vecs + channel_block * SUBGROUP_VECS + lane;
             for (var ci = 0u; ci < params.in_channels; ci++) {
-                let a = quad_values(ta, ci * in_plane, relu_in);
-                let b = quad_values(tb, ci * in_plane, relu_in);
-                let mine = weights[row];
-                let w_lo = weights_of_lanes_0_to_3(mine);
-                let w_hi = weights_of_lanes_4_to_7(mine);
-                lo_a = quad_step(lo_a, w_lo, a);
-                lo_b = quad_step(lo_b, w_lo, b);
-                hi_a = quad_step(hi_a, w_hi, a);
-                hi_b = quad_step(hi_b, w_hi, b);
+                let w = block_weights(weights[row], weights[row + 8u]);
+                sums_a = block_step(sums_a, w, quad_values(ta, ci * in_plane, relu_in));
+                sums_b = block_step(sums_b, w, quad_values(tb, ci * in_plane, relu_in));
                 row += params.channel_vecs;
             }
         }
     }
     let channel0 = channel_block * SUBGROUP_VECS * 4u;
-    quad_sums_store(qa, slice, channel0, lo_a);
-    quad_sums_store(qb, slice, channel0, lo_b);
-    quad_sums_store(qa, slice, channel0 + 16u, hi_a);
-    quad_sums_store(qb, slice, channel0 + 16u, hi_b);
+    block_store(qa, slice, channel0, sums_a);
+    block_store(qb, slice, channel0, sums_b);
 }

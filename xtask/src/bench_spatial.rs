@@ -1,6 +1,6 @@
 //! Timings of the network's spatial kernels at the base configuration (476 x 644,
 //! 8 views; MODEL.md §3, §5): the patch embed, the ResNet stem and layer1 convolutions,
-//! the DPT head's 3x3 convolutions and the stem's max pool, each reported in ms and
+//! the DPT head's heaviest convolutions and the stem's max pool, each reported in ms and
 //! GFLOP/s (2 FLOP per multiply-add) on whatever adapter `Gpu::new` picks.
 //!
 //! Each kernel runs once to warm up (pipeline compilation, first touch of the buffers),
@@ -49,6 +49,9 @@ impl ConvCase {
 pub fn base_cases(views: u32) -> Vec<ConvCase> {
     let image = ImageShape { batch: views, height: 476, width: 644 };
     let quarter = ImageShape { batch: views, height: 119, width: 161 };
+    // The head's level sizes: the 34 x 46 patch grid, and 4x it (level 1, refinenet1).
+    let grid = ImageShape { batch: views, height: 34, width: 46 };
+    let level1 = ImageShape { batch: views, height: 136, width: 184 };
     let plain = ConvCase {
         name: "",
         input: image,
@@ -91,6 +94,46 @@ pub fn base_cases(views: u32) -> Vec<ConvCase> {
             stride: 1,
             padding: 1,
             relu_input: true,
+            ..plain
+        },
+        ConvCase {
+            name: "DPT refinenet1 3x3 128→128 @136x184 (ReLU in)",
+            input: level1,
+            in_channels: 128,
+            out_channels: 128,
+            kernel: 3,
+            stride: 1,
+            padding: 1,
+            relu_input: true,
+            ..plain
+        },
+        ConvCase {
+            name: "DPT layer1_rn 3x3 96→128 @136x184",
+            input: level1,
+            in_channels: 96,
+            out_channels: 128,
+            kernel: 3,
+            stride: 1,
+            padding: 1,
+            ..plain
+        },
+        ConvCase {
+            name: "DPT projects.3 1x1 1536→768 @34x46",
+            input: grid,
+            in_channels: 1536,
+            out_channels: 768,
+            kernel: 1,
+            stride: 1,
+            ..plain
+        },
+        ConvCase {
+            name: "DPT resize 3x3/2 768→768 @34x46",
+            input: grid,
+            in_channels: 768,
+            out_channels: 768,
+            kernel: 3,
+            stride: 2,
+            padding: 1,
             ..plain
         },
     ]

@@ -370,6 +370,19 @@ impl Linear {
         })
     }
 
+    /// A 1x1 convolution as the Linear layer it is on token-major input: its weight
+    /// `[Cout, Cin, 1, 1]` is a Linear weight `[Cout, Cin]` as it lies in memory.
+    pub fn pointwise(gpu: &Gpu, name: &str, c: &host::Conv2d) -> Result<Linear, GpuError> {
+        let [outputs, inputs, kh, kw]: [usize; 4] = c.weight.dims();
+        assert!(kh == 1 && kw == 1 && c.stride == 1 && c.padding == 0, "{name}: not a 1x1 convolution");
+        Ok(Linear {
+            weight: gpu.upload(name, &c.weight.data)?,
+            bias: c.bias.as_ref().map(|b| gpu.upload(&format!("{name}.bias"), &b.data)).transpose()?,
+            in_features: inputs as u32,
+            out_features: outputs as u32,
+        })
+    }
+
     /// `y[offsets.y ..] = epilogue(x[offsets.x ..] Wᵀ + b)` over `rows` rows of existing
     /// tensors.
     #[allow(clippy::too_many_arguments)]
@@ -972,7 +985,9 @@ pub enum Resize {
 pub struct Head {
     /// LayerNorm(2·dim), eps 1e-5, applied to each of the four inputs.
     pub norm: LayerNorm,
-    pub projects: Vec<Conv>,
+    /// The 1x1 `projects` convolutions, run as matmuls on the normed tokens (the matmul
+    /// kernels are faster than the convolution's on these 2C-deep reductions).
+    pub projects: Vec<Linear>,
     pub resize_layers: Vec<Resize>,
     pub layer_rn: Vec<Conv>,
     /// Index 0 = refinenet1.
@@ -988,7 +1003,7 @@ impl Head {
         let mut resize_layers = Vec::new();
         let mut layer_rn = Vec::new();
         for i in 0..4 {
-            projects.push(Conv::new(gpu, k, pass, &format!("head.projects.{i}"), &h.projects[i])?);
+            projects.push(Linear::pointwise(gpu, &format!("head.projects.{i}"), &h.projects[i])?);
             resize_layers.push(match &h.resize_layers[i] {
                 host::Resize::Up(t) => {
                     Resize::Up(ConvTranspose::new(gpu, k, pass, &format!("head.resize_layers.{i}"), t)?)
@@ -1033,9 +1048,10 @@ impl Head {
             .max(self.proj.weights.out_channels as u64 * area(quarter));
         let mut sizes = Vec::with_capacity(4);
         for i in 0..4 {
-            // The normed tokens and their image, the projection, and (after the resize) the
+            // The normed tokens, their projection and its image, and (after the resize) the
             // level's layer_rn, its input being the resize's output.
-            largest = largest.max(widest(&self.projects[i]) * area(grid));
+            let project = &self.projects[i];
+            largest = largest.max(project.in_features.max(project.out_features) as u64 * area(grid));
             let size = match &self.resize_layers[i] {
                 Resize::Up(t) => (grid.0 * t.stride, grid.1 * t.stride),
                 Resize::Identity => grid,
@@ -1110,16 +1126,16 @@ impl Head {
     ) -> Result<Maps, GpuError> {
         let mut levels = Vec::with_capacity(4);
         for (i, t) in normed.iter().enumerate() {
-            let s = t.shape;
-            let image = Maps {
-                tensor: gpu.zeros("head level input", 4 * s.count())?,
+            let projected = self.projects[i].forward(gpu, k, pass, t, Epilogue::Store).map_err(gpu_error)?;
+            let s = projected.shape;
+            let x = Maps {
+                tensor: gpu.zeros("head level", 4 * s.count())?,
                 batch: s.batch,
                 channels: s.channels,
                 height: grid.0,
                 width: grid.1,
             };
-            k.layout.tokens_to_image(gpu, pass, &t.tensor, s, &image.tensor);
-            let x = self.projects[i].forward(gpu, k, pass, &image, false, false, None)?;
+            k.layout.tokens_to_image(gpu, pass, &projected.tensor, s, &x.tensor);
             let x = match &self.resize_layers[i] {
                 Resize::Up(t) => t.forward(gpu, k, pass, &x)?,
                 Resize::Identity => x,

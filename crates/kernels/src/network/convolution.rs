@@ -13,7 +13,7 @@ use s2smvs_runtime::{Gpu, GpuError, KernelProfile, Tensor};
 const WORKGROUP: u64 = crate::shader::WORKGROUP;
 // Mirrors of the WGSL constants that shape the dispatch.
 const BLOCK_VECS: u64 = 4;
-const SUBGROUP_VECS: u64 = 8;
+const SUBGROUP_VECS: u64 = 16;
 const BLOCK_PIXELS: u64 = 8;
 const TILE: u64 = 64;
 /// vec4 after the packed weights: the widest channel block (conv2d_subgroups') reads
@@ -72,8 +72,8 @@ pub enum ConvVariant {
     RegisterBlocked,
     /// 64 x 64 output tiles staged through workgroup memory: real GPUs.
     WorkgroupTiled,
-    /// RegisterBlocked with 32-channel blocks whose weights each lane of an 8-lane
-    /// subgroup loads one vec4 of and broadcasts: CPU rasterisers with subgroups.
+    /// RegisterBlocked with 64-channel blocks whose weights the lanes of an 8-lane
+    /// subgroup load two vec4 each of and broadcast: CPU rasterisers with subgroups.
     Subgroups,
 }
 
