@@ -87,10 +87,15 @@ fn mac(acc: mat4x4<f32>, xt: mat4x4<f32>, w: mat4x4<f32>) -> mat4x4<f32> {
     return r;
 }
 
-// Offsets (in vec4) of 4 consecutive rows starting at `first` of a [rows, K/4] matrix;
-// rows past the end repeat the last one (their outputs are dropped at the store).
+// 4 consecutive rows starting at `first` of a matrix of `rows` rows; rows past the end
+// repeat the last one (their outputs are dropped at the store).
+fn quad_rows(first: u32, rows: u32) -> vec4<u32> {
+    return min(vec4(first) + vec4(0u, 1u, 2u, 3u), vec4(rows - 1u));
+}
+
+// The same rows' offsets (in vec4) in a [rows, K/4] matrix.
 fn quad_offsets(first: u32, rows: u32, k4: u32) -> vec4<u32> {
-    return min(vec4(first) + vec4(0u, 1u, 2u, 3u), vec4(rows - 1u)) * k4;
+    return quad_rows(first, rows) * k4;
 }
 
 // The 4 rows of X at offsets `o` (quad_offsets) and K-quad k, transposed: column k holds

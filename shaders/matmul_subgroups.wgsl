@@ -11,9 +11,12 @@
 // one 64-row block of X: each lane loads 8 of its rows, and subgroupBroadcast (a
 // register shuffle, not a load) hands every row to every lane; each lane loads its own
 // 8 rows of W. Per K-quad a subgroup loads 64 + 64 vec4 for 8·64·8·4 multiply-adds, where
-// matmul_registers loads 8·48 vec4 for 8·32·16·4.
+// matmul_registers loads 8·48 vec4 for 8·32·16·4. W comes as texels: lavapipe fetches a
+// texel for all lanes at once, where a storage load is a loop over the lanes (the
+// weights are uploaded once, so the texture costs no copies).
 //
-// Bindings: those of matmul.wgsl. Dispatch: one subgroup per 64x64 block of Y (lane l
+// Bindings: those of matmul.wgsl but 2: W is 6, weight_texels [N rows of K/4 rgba32float
+// texels], texel (k, n) = W[n, 4k … 4k + 3]. Dispatch: one subgroup per 64x64 block of Y (lane l
 // takes columns 8l … 8l + 7 of the block), blocks folded 1D over whole workgroups:
 // ceil(ceil(M/64)·ceil(N/64)·8 / 64) workgroups of 64. The host picks this variant only
 // where the device has subgroups of exactly 8 lanes, consecutive in the workgroup.
@@ -21,6 +24,14 @@
 const SUBGROUP_LANES: u32 = 8u;
 const SUBGROUP_ROWS: u32 = 64u;
 const LANE_COLS: u32 = 8u;
+
+@group(0) @binding(6) var weight_texels: texture_2d<f32>;
+
+// W's rows `rows` at K-quad k: column j is row rows[j] (w_quad's layout).
+fn w_texel_quad(rows: vec4<u32>, k: u32) -> mat4x4<f32> {
+    return mat4x4<f32>(textureLoad(weight_texels, vec2(k, rows.x), 0), textureLoad(weight_texels, vec2(k, rows.y), 0),
+                       textureLoad(weight_texels, vec2(k, rows.z), 0), textureLoad(weight_texels, vec2(k, rows.w), 0));
+}
 
 // 4 rows x 8 columns of Y (or W's 8 rows at one K-quad): two quads side by side.
 struct Pair {
@@ -96,8 +107,8 @@ fn matmul_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
     let m = params.rows;
     let n = params.cols;
     let k4 = params.inner / 4u;
-    let w0 = quad_offsets(col, n, k4);
-    let w1 = quad_offsets(col + 4u, n, k4);
+    let w0 = quad_rows(col, n);
+    let w1 = quad_rows(col + 4u, n);
     // This lane's rows of the block: row + lane + 8t for t = 0 … 7 (clamped like x_quad's).
     let steps = vec4(0u, 8u, 16u, 24u);
     let last = vec4(m - 1u);
@@ -106,7 +117,7 @@ fn matmul_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
     let hi = xs + min(vec4(row + lane + 32u) + steps, last) * k4;
     var a0: Rows16; var a1: Rows16; var a2: Rows16; var a3: Rows16;
     for (var k = 0u; k < k4; k++) {
-        let wk = Pair(w_quad(w0, k), w_quad(w1, k));
+        let wk = Pair(w_texel_quad(w0, k), w_texel_quad(w1, k));
         a0 = rows16_step(a0, shared_rows(x[lo.x + k], x[lo.y + k]), wk);
         a1 = rows16_step(a1, shared_rows(x[lo.z + k], x[lo.w + k]), wk);
         a2 = rows16_step(a2, shared_rows(x[hi.x + k], x[hi.y + k]), wk);

@@ -35,6 +35,8 @@ pub struct AdapterReport {
     /// Lanes per subgroup where the device has the subgroup feature and one fixed
     /// subgroup size; kernels that need subgroups run only where this is their size.
     pub subgroup_lanes: Option<u32>,
+    /// The longest side of a 2D texture, in texels.
+    pub max_texture_side: u32,
 }
 
 impl std::fmt::Display for AdapterReport {
@@ -129,6 +131,7 @@ impl Gpu {
             subgroup_lanes: (device.features().contains(wgpu::Features::SUBGROUP)
                 && info.subgroup_min_size == info.subgroup_max_size)
                 .then_some(info.subgroup_min_size),
+            max_texture_side: limits.max_texture_dimension_2d,
         };
         let errors = Arc::new(Mutex::new(Vec::new()));
         let sink = errors.clone();

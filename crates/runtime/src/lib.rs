@@ -10,5 +10,5 @@ mod tensor;
 pub use device::{AdapterReport, Gpu, KernelProfile};
 pub use error::GpuError;
 pub use schedule::{dispatch_grid, Schedule, StageTiming};
-pub use tensor::{MemoryStats, PagedTensor, Tensor};
+pub use tensor::{MemoryStats, PagedTensor, Tensor, Texels};
 pub use wgpu;

@@ -48,6 +48,31 @@ impl Tensor {
     }
 }
 
+/// A named read-only 2D texture of rgba32float texels (4 f32 each), `height` rows of
+/// `width` texels: data that kernels fetch with `textureLoad`. On CPU rasterisers a texel
+/// fetch costs much less than a storage-buffer load of the same vec4.
+pub struct Texels {
+    pub texture: wgpu::Texture,
+    pub view: wgpu::TextureView,
+    pub width: u32,
+    pub height: u32,
+    pub bytes: u64,
+    pub name: String,
+    tracker: Arc<MemoryTracker>,
+}
+
+impl Drop for Texels {
+    fn drop(&mut self) {
+        self.tracker.release(self.bytes);
+    }
+}
+
+impl Texels {
+    pub fn binding(&self) -> wgpu::BindingResource<'_> {
+        wgpu::BindingResource::TextureView(&self.view)
+    }
+}
+
 /// A tensor split along its outermost axis into pages that each fit one binding, for
 /// data (such as all views' feature maps) that can exceed the adapter's limit while
 /// every kernel still needs all of it at once.
@@ -109,6 +134,58 @@ impl Gpu {
             })
         })?;
         Ok(self.track(name, buffer, bytes.len() as u64))
+    }
+
+    /// Whether a texture of `width` x `height` texels can be made on this device.
+    pub fn texels_fit(&self, width: u32, height: u32) -> bool {
+        (1..=self.report.max_texture_side).contains(&width)
+            && (1..=self.report.max_texture_side).contains(&height)
+    }
+
+    /// `data` (row-major, `height` rows of `4·width` f32) as rgba32float texels.
+    /// Panics unless `data` holds exactly that many values (a program error); refuses a
+    /// side beyond the device's limit ([`Gpu::texels_fit`]) with `TensorTooLarge`.
+    pub fn upload_texels(
+        &self,
+        name: &str,
+        data: &[f32],
+        width: u32,
+        height: u32,
+    ) -> Result<Texels, GpuError> {
+        assert_eq!(data.len() as u64, 4 * width as u64 * height as u64, "{name}: texel data");
+        let bytes = 16 * width as u64 * height as u64;
+        if !self.texels_fit(width, height) {
+            let side = self.report.max_texture_side as u64;
+            return Err(GpuError::TensorTooLarge { name: name.to_string(), bytes, limit: 16 * side * side });
+        }
+        let texture = self.checked(name, || {
+            self.device.create_texture_with_data(
+                &self.queue,
+                &wgpu::TextureDescriptor {
+                    label: Some(name),
+                    size: wgpu::Extent3d { width, height, depth_or_array_layers: 1 },
+                    mip_level_count: 1,
+                    sample_count: 1,
+                    dimension: wgpu::TextureDimension::D2,
+                    format: wgpu::TextureFormat::Rgba32Float,
+                    usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+                    view_formats: &[],
+                },
+                wgpu::util::TextureDataOrder::LayerMajor,
+                bytemuck::cast_slice(data),
+            )
+        })?;
+        let view = texture.create_view(&wgpu::TextureViewDescriptor::default());
+        self.memory.allocate(bytes);
+        Ok(Texels {
+            texture,
+            view,
+            width,
+            height,
+            bytes,
+            name: name.to_string(),
+            tracker: self.memory.clone(),
+        })
     }
 
     /// Uploads `data` (`items` equal parts along the outer axis) as pages of whole items

@@ -34,7 +34,7 @@ use s2smvs_kernels::network::convolution::{
 };
 use s2smvs_kernels::network::elementwise::{Elementwise, OutputMaps};
 use s2smvs_kernels::network::layout::{Layout, Strides, TokenShape};
-use s2smvs_kernels::network::matmul::{Epilogue, Matmul, MatmulShape, RowOffsets};
+use s2smvs_kernels::network::matmul::{Epilogue, Matmul, MatmulShape, MatmulWeight, RowOffsets};
 use s2smvs_kernels::network::normalization::{HeadShape, NormAffine, Normalization, Rope};
 use s2smvs_kernels::network::pooling::Pooling;
 use s2smvs_kernels::network::resample::Resample;
@@ -337,20 +337,22 @@ impl ConvTranspose {
 
 /// `y = x Wᵀ + b`.
 pub struct Linear {
-    pub weight: Tensor,
+    /// `[out, in]`, in the form the matmul variant reads.
+    pub weight: MatmulWeight,
     pub bias: Option<Tensor>,
     pub in_features: u32,
     pub out_features: u32,
 }
 
 impl Linear {
-    pub fn new(gpu: &Gpu, name: &str, l: &host::Linear) -> Result<Linear, GpuError> {
-        Self::part(gpu, name, l, 0, 1)
+    pub fn new(gpu: &Gpu, k: &Kernels, name: &str, l: &host::Linear) -> Result<Linear, GpuError> {
+        Self::part(gpu, k, name, l, 0, 1)
     }
 
     /// Output rows `part` of `parts` equal parts of `l`: the q, k or v of a fused qkv.
     pub fn part(
         gpu: &Gpu,
+        k: &Kernels,
         name: &str,
         l: &host::Linear,
         part: usize,
@@ -358,8 +360,9 @@ impl Linear {
     ) -> Result<Linear, GpuError> {
         let (outputs, inputs) = (l.out_features() / parts, l.in_features());
         let rows = part * outputs..(part + 1) * outputs;
+        let data = &l.weight.data[rows.start * inputs..rows.end * inputs];
         Ok(Linear {
-            weight: gpu.upload(name, &l.weight.data[rows.start * inputs..rows.end * inputs])?,
+            weight: k.matmul.upload_weight(gpu, name, data, outputs as u32, inputs as u32)?,
             bias: l
                 .bias
                 .as_ref()
@@ -372,11 +375,11 @@ impl Linear {
 
     /// A 1x1 convolution as the Linear layer it is on token-major input: its weight
     /// `[Cout, Cin, 1, 1]` is a Linear weight `[Cout, Cin]` as it lies in memory.
-    pub fn pointwise(gpu: &Gpu, name: &str, c: &host::Conv2d) -> Result<Linear, GpuError> {
+    pub fn pointwise(gpu: &Gpu, k: &Kernels, name: &str, c: &host::Conv2d) -> Result<Linear, GpuError> {
         let [outputs, inputs, kh, kw]: [usize; 4] = c.weight.dims();
         assert!(kh == 1 && kw == 1 && c.stride == 1 && c.padding == 0, "{name}: not a 1x1 convolution");
         Ok(Linear {
-            weight: gpu.upload(name, &c.weight.data)?,
+            weight: k.matmul.upload_weight(gpu, name, &c.weight.data, outputs as u32, inputs as u32)?,
             bias: c.bias.as_ref().map(|b| gpu.upload(&format!("{name}.bias"), &b.data)).transpose()?,
             in_features: inputs as u32,
             out_features: outputs as u32,
@@ -426,10 +429,10 @@ pub struct Mlp {
 }
 
 impl Mlp {
-    pub fn new(gpu: &Gpu, name: &str, m: &host::Mlp) -> Result<Mlp, GpuError> {
+    pub fn new(gpu: &Gpu, k: &Kernels, name: &str, m: &host::Mlp) -> Result<Mlp, GpuError> {
         Ok(Mlp {
-            fc1: Linear::new(gpu, &format!("{name}.fc1"), &m.fc1)?,
-            fc2: Linear::new(gpu, &format!("{name}.fc2"), &m.fc2)?,
+            fc1: Linear::new(gpu, k, &format!("{name}.fc1"), &m.fc1)?,
+            fc2: Linear::new(gpu, k, &format!("{name}.fc2"), &m.fc2)?,
         })
     }
 
@@ -530,18 +533,18 @@ pub struct Attention {
 }
 
 impl Attention {
-    pub fn new(gpu: &Gpu, name: &str, a: &host::Attention) -> Result<Attention, GpuError> {
+    pub fn new(gpu: &Gpu, k: &Kernels, name: &str, a: &host::Attention) -> Result<Attention, GpuError> {
         let norm = |n: &Option<host::LayerNorm>, what: &str| {
             n.as_ref().map(|n| LayerNorm::new(gpu, &format!("{name}.{what}"), n)).transpose()
         };
-        let part = |i: usize, what: &str| Linear::part(gpu, &format!("{name}.qkv ({what})"), &a.qkv, i, 3);
+        let part = |i: usize, what: &str| Linear::part(gpu, k, &format!("{name}.qkv ({what})"), &a.qkv, i, 3);
         Ok(Attention {
             q: part(0, "q")?,
             k: part(1, "k")?,
             v: part(2, "v")?,
             q_norm: norm(&a.q_norm, "q_norm")?,
             k_norm: norm(&a.k_norm, "k_norm")?,
-            proj: Linear::new(gpu, &format!("{name}.proj"), &a.proj)?,
+            proj: Linear::new(gpu, k, &format!("{name}.proj"), &a.proj)?,
             heads: a.heads as u32,
         })
     }
@@ -589,13 +592,13 @@ pub struct Block {
 }
 
 impl Block {
-    pub fn new(gpu: &Gpu, name: &str, b: &host::Block) -> Result<Block, GpuError> {
+    pub fn new(gpu: &Gpu, k: &Kernels, name: &str, b: &host::Block) -> Result<Block, GpuError> {
         Ok(Block {
             norm1: LayerNorm::new(gpu, &format!("{name}.norm1"), &b.norm1)?,
-            attn: Attention::new(gpu, &format!("{name}.attn"), &b.attn)?,
+            attn: Attention::new(gpu, k, &format!("{name}.attn"), &b.attn)?,
             ls1: upload(gpu, &format!("{name}.ls1.gamma"), &b.ls1.gamma)?,
             norm2: LayerNorm::new(gpu, &format!("{name}.norm2"), &b.norm2)?,
-            mlp: Mlp::new(gpu, &format!("{name}.mlp"), &b.mlp)?,
+            mlp: Mlp::new(gpu, k, &format!("{name}.mlp"), &b.mlp)?,
             ls2: upload(gpu, &format!("{name}.ls2.gamma"), &b.ls2.gamma)?,
         })
     }
@@ -683,7 +686,7 @@ impl Encoder {
                 .blocks
                 .iter()
                 .enumerate()
-                .map(|(i, b)| Block::new(gpu, &format!("encoder.blocks.{i}"), b))
+                .map(|(i, b)| Block::new(gpu, k, &format!("encoder.blocks.{i}"), b))
                 .collect::<Result<_, _>>()?,
             norm: LayerNorm::new(gpu, "encoder.norm", &e.norm)?,
         })
@@ -782,10 +785,10 @@ pub struct Trunk {
 }
 
 impl Trunk {
-    pub fn new(gpu: &Gpu, t: &host::Trunk) -> Result<Trunk, GpuError> {
+    pub fn new(gpu: &Gpu, k: &Kernels, t: &host::Trunk) -> Result<Trunk, GpuError> {
         Ok(Trunk {
-            frame: Block::new(gpu, "trunk.frame", &t.frame)?,
-            global: Block::new(gpu, "trunk.global", &t.global)?,
+            frame: Block::new(gpu, k, "trunk.frame", &t.frame)?,
+            global: Block::new(gpu, k, "trunk.global", &t.global)?,
             steps: t.steps,
         })
     }
@@ -1003,7 +1006,7 @@ impl Head {
         let mut resize_layers = Vec::new();
         let mut layer_rn = Vec::new();
         for i in 0..4 {
-            projects.push(Linear::pointwise(gpu, &format!("head.projects.{i}"), &h.projects[i])?);
+            projects.push(Linear::pointwise(gpu, k, &format!("head.projects.{i}"), &h.projects[i])?);
             resize_layers.push(match &h.resize_layers[i] {
                 host::Resize::Up(t) => {
                     Resize::Up(ConvTranspose::new(gpu, k, pass, &format!("head.resize_layers.{i}"), t)?)
@@ -1233,10 +1236,10 @@ impl NetworkGpu {
                     Encoder::new(gpu, k, pass, &model.encoder)?,
                     Matcher::new(gpu, k, pass, &model.matcher)?,
                     Conv::new(gpu, k, pass, "ray_embed.proj", &model.ray_embed)?,
-                    Mlp::new(gpu, "ray_merge", &model.ray_merge)?,
+                    Mlp::new(gpu, k, "ray_merge", &model.ray_merge)?,
                     Conv::new(gpu, k, pass, "cost_embed.proj", &model.cost_embed)?,
-                    Mlp::new(gpu, "cost_merge", &model.cost_merge)?,
-                    Trunk::new(gpu, &model.trunk)?,
+                    Mlp::new(gpu, k, "cost_merge", &model.cost_merge)?,
+                    Trunk::new(gpu, k, &model.trunk)?,
                     Head::new(gpu, k, pass, &model.head)?,
                 ))
             })?;

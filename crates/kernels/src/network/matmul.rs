@@ -8,16 +8,17 @@
 //!
 //! Three variants compute the same product, picked per adapter by [`MatmulVariant::for_gpu`]:
 //! on CPU rasterisers (lavapipe) [`MatmulVariant::Subgroups`] where the device has
-//! subgroups of 8 lanes (64x64 blocks per subgroup, rows of X shared by broadcast), else
-//! [`MatmulVariant::Registers`] (32x16 outputs per invocation); on GPUs
-//! [`MatmulVariant::Tiled`] (64x64 workgroup tiles staged through workgroup memory).
+//! subgroups of 8 lanes (64x64 blocks per subgroup, rows of X shared by broadcast, W
+//! fetched as texels), else [`MatmulVariant::Registers`] (32x16 outputs per invocation);
+//! on GPUs [`MatmulVariant::Tiled`] (64x64 workgroup tiles staged through workgroup
+//! memory). Weights are uploaded in the form the variant reads ([`Matmul::upload_weight`]).
 //!
 //! [`ShapeError`] and [`seconds_per_run`] serve the attention, normalization and
 //! elementwise bindings too.
 
 use crate::Shader;
 use bytemuck::{Pod, Zeroable};
-use s2smvs_runtime::{Gpu, GpuError, KernelProfile, Tensor};
+use s2smvs_runtime::{Gpu, GpuError, KernelProfile, Tensor, Texels};
 
 // Mirrors of the WGSL constants that shape the dispatch.
 const BLOCK_ROWS: u64 = 32;
@@ -142,6 +143,31 @@ impl MatmulVariant {
     }
 }
 
+/// A Linear weight `[N, K]` in the form a variant reads.
+pub enum MatmulWeight {
+    /// Row-major storage: what Registers and Tiled read (and Subgroups, through the
+    /// Registers kernel, where the weight cannot be a texture).
+    Buffer(Tensor),
+    /// N rows of K/4 rgba32float texels: what Subgroups reads.
+    Texels(Texels),
+}
+
+impl MatmulWeight {
+    pub fn name(&self) -> &str {
+        match self {
+            MatmulWeight::Buffer(t) => &t.name,
+            MatmulWeight::Texels(t) => &t.name,
+        }
+    }
+
+    pub fn bytes(&self) -> u64 {
+        match self {
+            MatmulWeight::Buffer(t) => t.bytes,
+            MatmulWeight::Texels(t) => t.bytes,
+        }
+    }
+}
+
 /// `M x K` times `(N x K)ᵀ`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct MatmulShape {
@@ -206,8 +232,14 @@ impl Matmul {
     /// A given variant, whatever the adapter's profile (tests force each); Subgroups is
     /// refused (`GpuError::Unsupported`) where [`MatmulVariant::runs_on`] says no.
     pub fn with_variant(gpu: &Gpu, variant: MatmulVariant) -> Result<Self, GpuError> {
+        // Subgroups falls back to the Registers kernel (compiled in the same module) for
+        // weights that exceed the device's texture side.
+        let entries: &[&'static str] = match variant {
+            MatmulVariant::Subgroups => &["matmul_subgroups", "matmul_registers"],
+            _ => &[variant.entry()],
+        };
         Ok(Matmul {
-            shader: Shader::new(gpu, variant.file(), &[variant.entry()])?,
+            shader: Shader::new(gpu, variant.file(), entries)?,
             variant,
             unused: gpu.zeros("matmul unused", 16)?,
         })
@@ -217,12 +249,35 @@ impl Matmul {
         self.variant
     }
 
+    /// The weight `[rows = N, inner = K]` (row-major `data`) in the form this variant
+    /// reads: texels for Subgroups where K is a multiple of 4 and the texture fits the
+    /// device, storage otherwise.
+    pub fn upload_weight(
+        &self,
+        gpu: &Gpu,
+        name: &str,
+        data: &[f32],
+        rows: u32,
+        inner: u32,
+    ) -> Result<MatmulWeight, GpuError> {
+        assert_eq!(data.len() as u64, rows as u64 * inner as u64, "{name}: weight [{rows}, {inner}]");
+        let texels = self.variant == MatmulVariant::Subgroups
+            && inner.is_multiple_of(4)
+            && gpu.texels_fit(inner / 4, rows);
+        Ok(if texels {
+            MatmulWeight::Texels(gpu.upload_texels(name, data, inner / 4, rows)?)
+        } else {
+            MatmulWeight::Buffer(gpu.upload(name, data)?)
+        })
+    }
+
     /// GFLOP/s of `shape` with a bias (zero inputs; the arithmetic does not depend on
     /// the values), averaged over `repeats` runs.
     pub fn benchmark(&self, gpu: &Gpu, shape: MatmulShape, repeats: u32) -> Result<f64, GpuError> {
         let (m, k, n) = (shape.rows as u64, shape.inner as u64, shape.cols as u64);
         let x = gpu.zeros("bench x", m * k * 4)?;
-        let w = gpu.zeros("bench weight", n * k * 4)?;
+        let w =
+            self.upload_weight(gpu, "bench weight", &vec![0.0; (n * k) as usize], shape.cols, shape.inner)?;
         let b = gpu.zeros("bench bias", n * 4)?;
         let y = gpu.zeros("bench y", m * n * 4)?;
         let run = |pass: &mut wgpu::ComputePass<'_>| {
@@ -241,7 +296,7 @@ impl Matmul {
         pass: &mut wgpu::ComputePass<'_>,
         shape: MatmulShape,
         x: &Tensor,
-        weight: &Tensor,
+        weight: &MatmulWeight,
         bias: Option<&Tensor>,
         epilogue: Epilogue<'_>,
         y: &Tensor,
@@ -258,7 +313,7 @@ impl Matmul {
         shape: MatmulShape,
         offsets: RowOffsets,
         x: &Tensor,
-        weight: &Tensor,
+        weight: &MatmulWeight,
         bias: Option<&Tensor>,
         epilogue: Epilogue<'_>,
         y: &Tensor,
@@ -272,7 +327,41 @@ impl Matmul {
         }
         let (m, k, n) = (rows as u64, inner as u64, cols as u64);
         require_elements("matmul", x, (offsets.x as u64 + m) * k, "x [M, K] from its row offset")?;
-        require_elements("matmul", weight, n * k, "weight [N, K]")?;
+        // The kernel that runs: Subgroups reads texel weights, and runs its Registers
+        // fallback on storage ones.
+        let entry = match (self.variant, weight) {
+            (MatmulVariant::Subgroups, MatmulWeight::Texels(t)) => {
+                if (t.width, t.height) != (inner / 4, cols) {
+                    return Err(ShapeError {
+                        kernel: "matmul",
+                        message: format!(
+                            "`{}` holds {}x{} texels, the shape needs {}x{cols}",
+                            t.name,
+                            t.width,
+                            t.height,
+                            inner / 4
+                        ),
+                    });
+                }
+                MatmulVariant::Subgroups
+            }
+            (variant, MatmulWeight::Buffer(w)) => {
+                require_elements("matmul", w, n * k, "weight [N, K]")?;
+                match variant {
+                    MatmulVariant::Subgroups => MatmulVariant::Registers,
+                    other => other,
+                }
+            }
+            (variant, MatmulWeight::Texels(t)) => {
+                return Err(ShapeError {
+                    kernel: "matmul",
+                    message: format!(
+                        "`{}` is texels, which only the Subgroups variant reads, not {variant:?}",
+                        t.name
+                    ),
+                })
+            }
+        };
         require_elements("matmul", y, (offsets.y as u64 + m) * n, "y [M, N] from its row offset")?;
         if let Some(b) = bias {
             require_elements("matmul", b, n, "bias [N]")?;
@@ -296,7 +385,7 @@ impl Matmul {
         }
         let tiles = [n.div_ceil(TILE), m.div_ceil(TILE)];
         let limit = gpu.report.max_workgroups_per_dimension as u64;
-        if self.variant == MatmulVariant::Tiled && tiles.iter().any(|t| *t > limit) {
+        if entry == MatmulVariant::Tiled && tiles.iter().any(|t| *t > limit) {
             return Err(ShapeError {
                 kernel: "matmul",
                 message: format!("tiles {tiles:?} exceed {limit} per dimension"),
@@ -312,16 +401,21 @@ impl Matmul {
             _pad: [0; 2],
         };
         let params = gpu.uniform("matmul", &p);
+        let weight_binding = match weight {
+            MatmulWeight::Buffer(w) => (2, w.binding()),
+            MatmulWeight::Texels(t) => (6, t.binding()),
+        };
         let bindings = [
             (0, params.as_entire_binding()),
             (1, x.binding()),
-            (2, weight.binding()),
+            weight_binding,
             (3, bias.unwrap_or(&self.unused).binding()),
             (4, gamma.unwrap_or(&self.unused).binding()),
             (5, y.binding()),
         ];
-        let entry = self.variant.entry();
-        match self.variant {
+        let variant = entry;
+        let entry = variant.entry();
+        match variant {
             MatmulVariant::Registers => {
                 let blocks = m.div_ceil(BLOCK_ROWS) * n.div_ceil(BLOCK_COLS);
                 self.shader.dispatch(gpu, pass, entry, &bindings, blocks);
@@ -388,11 +482,29 @@ pub(crate) mod tests {
         }
     }
 
+    /// The case's weight as `kernel` reads it; Subgroups must get texels (else its
+    /// tests would only run the storage fallback).
+    fn weight(kernel: &Matmul, case: &Case) -> MatmulWeight {
+        let MatmulShape { inner, cols, .. } = case.shape;
+        let w = kernel.upload_weight(test_scenes::gpu(), "weight", &case.weight, cols, inner).unwrap();
+        let texels = matches!(w, MatmulWeight::Texels(_));
+        assert_eq!(
+            texels,
+            kernel.variant() == MatmulVariant::Subgroups,
+            "{:?} weight form",
+            kernel.variant()
+        );
+        w
+    }
+
     /// Runs `case` with `epilogue` on `kernel`; `y` starts as the case's residual.
     fn run_case(kernel: &Matmul, case: &Case, epilogue: &str) -> Vec<f32> {
+        run_with_weight(kernel, case, epilogue, &weight(kernel, case))
+    }
+
+    fn run_with_weight(kernel: &Matmul, case: &Case, epilogue: &str, w: &MatmulWeight) -> Vec<f32> {
         let gpu = test_scenes::gpu();
         let x = gpu.upload("x", &case.x).unwrap();
-        let w = gpu.upload("weight", &case.weight).unwrap();
         let b = gpu.upload("bias", &case.bias).unwrap();
         let g = gpu.upload("gamma", &case.gamma).unwrap();
         let y = gpu.upload("y", &case.residual).unwrap();
@@ -402,7 +514,7 @@ pub(crate) mod tests {
             "residual" => Epilogue::Residual { gamma: None },
             _ => Epilogue::Residual { gamma: Some(&g) },
         };
-        run(gpu, |pass| kernel.encode(gpu, pass, case.shape, &x, &w, Some(&b), epilogue, &y).unwrap());
+        run(gpu, |pass| kernel.encode(gpu, pass, case.shape, &x, w, Some(&b), epilogue, &y).unwrap());
         gpu.read::<f32>(&y).unwrap()
     }
 
@@ -461,7 +573,7 @@ pub(crate) mod tests {
         }
         for kernel in kernels() {
             let xt = gpu.upload("x", &x).unwrap();
-            let w = gpu.upload("weight", &case.weight).unwrap();
+            let w = weight(&kernel, &case);
             let b = gpu.upload("bias", &case.bias).unwrap();
             let g = gpu.upload("gamma", &case.gamma).unwrap();
             let y = gpu.upload("y", &before).unwrap();
@@ -478,12 +590,41 @@ pub(crate) mod tests {
         }
     }
 
+    /// Subgroups on a weight that stays in storage (one wider than the device's texture
+    /// side would) runs its Registers fallback, with the same results.
+    #[test]
+    fn subgroups_on_storage_weights_runs_the_registers_kernel() {
+        let gpu = test_scenes::gpu();
+        if !MatmulVariant::Subgroups.runs_on(gpu) {
+            eprintln!("no 8-lane subgroups on {}: nothing to test", gpu.report.name);
+            return;
+        }
+        let kernel = Matmul::with_variant(gpu, MatmulVariant::Subgroups).unwrap();
+        let case = Case::new(77, 68, 130);
+        let storage = MatmulWeight::Buffer(gpu.upload("weight", &case.weight).unwrap());
+        let tol = 2e-5 * 68f32.sqrt();
+        let got = run_with_weight(&kernel, &case, "store", &storage);
+        assert_close("Subgroups on storage weights", &got, &case.product(), tol, tol);
+    }
+
     #[test]
     fn shapes_that_do_not_fit_are_refused_with_the_reason() {
         let gpu = test_scenes::gpu();
+        if MatmulVariant::Subgroups.runs_on(gpu) {
+            // Texels of another shape than the product's.
+            let kernel = Matmul::with_variant(gpu, MatmulVariant::Subgroups).unwrap();
+            let w = kernel.upload_weight(gpu, "weight", &[0.0; 6 * 8], 6, 8).unwrap();
+            let x = gpu.zeros("x", 4 * 6 * 12).unwrap();
+            let y = gpu.zeros("y", 4 * 6 * 6).unwrap();
+            run(gpu, |pass| {
+                let wider = MatmulShape { rows: 6, inner: 12, cols: 6 };
+                let e = kernel.encode(gpu, pass, wider, &x, &w, None, Epilogue::Store, &y).unwrap_err();
+                assert!(e.message.contains("2x6 texels") && e.message.contains("3x6"), "{e}");
+            });
+        }
         let kernel = Matmul::with_variant(gpu, MatmulVariant::Tiled).unwrap();
         let x = gpu.zeros("x", 4 * 6 * 8).unwrap();
-        let w = gpu.zeros("weight", 4 * 6 * 8).unwrap();
+        let w = MatmulWeight::Buffer(gpu.zeros("weight", 4 * 6 * 8).unwrap());
         let y = gpu.zeros("y", 4 * 6 * 6).unwrap();
         run(gpu, |pass| {
             let odd = MatmulShape { rows: 6, inner: 6, cols: 6 };
