@@ -81,18 +81,6 @@ fn rows16_step(acc: Rows16, x: Quads16, w: Pair) -> Rows16 {
                   pair_step(acc.p3, x.x3, w));
 }
 
-fn store_pair(row: u32, col: u32, acc: Pair) {
-    store_quad(row, col, acc.q0);
-    store_quad(row, col + 4u, acc.q1);
-}
-
-fn store_rows16(row: u32, col: u32, acc: Rows16) {
-    store_pair(row, col, acc.p0);
-    store_pair(row + 4u, col, acc.p1);
-    store_pair(row + 8u, col, acc.p2);
-    store_pair(row + 12u, col, acc.p3);
-}
-
 @compute @workgroup_size(WORKGROUP)
 fn matmul_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
                     @builtin(num_workgroups) groups: vec3<u32>,
@@ -123,8 +111,16 @@ fn matmul_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
         a2 = rows16_step(a2, shared_rows(x[hi.x + k], x[hi.y + k]), wk);
         a3 = rows16_step(a3, shared_rows(x[hi.z + k], x[hi.w + k]), wk);
     }
-    store_rows16(row, col, a0);
-    store_rows16(row + 16u, col, a1);
-    store_rows16(row + 32u, col, a2);
-    store_rows16(row + 48u, col, a3);
+    // Stored from an array in a loop, so that the epilogue (GELU's erf above all) is
+    // compiled 16 times rather than once per output: the fully unrolled store made the
+    // whole kernel ~10% slower on lavapipe. Quad i holds rows 4·(i / 2) … and columns
+    // 4·(i % 2) … of the lane's block.
+    var quads = array<mat4x4<f32>, 32>(
+        a0.p0.q0, a0.p0.q1, a0.p1.q0, a0.p1.q1, a0.p2.q0, a0.p2.q1, a0.p3.q0, a0.p3.q1,
+        a1.p0.q0, a1.p0.q1, a1.p1.q0, a1.p1.q1, a1.p2.q0, a1.p2.q1, a1.p3.q0, a1.p3.q1,
+        a2.p0.q0, a2.p0.q1, a2.p1.q0, a2.p1.q1, a2.p2.q0, a2.p2.q1, a2.p3.q0, a2.p3.q1,
+        a3.p0.q0, a3.p0.q1, a3.p1.q0, a3.p1.q1, a3.p2.q0, a3.p2.q1, a3.p3.q0, a3.p3.q1);
+    for (var i = 0u; i < 32u; i++) {
+        store_quad(row + 4u * (i / 2u), col + 4u * (i % 2u), quads[i]);
+    }
 }
