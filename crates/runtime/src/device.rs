@@ -98,7 +98,8 @@ impl Gpu {
         // Ask for everything the adapter offers: the defaults cap storage bindings at
         // 128 MiB and buffers at 256 MiB, well below what real GPUs allow.
         let limits = adapter.limits();
-        // Subgroups where offered: lavapipe's matmul shares loads across a subgroup's lanes.
+        // Subgroups where offered: on lavapipe the network's matmul, attention and
+        // convolutions share loads across a subgroup's lanes.
         let features = adapter.features() & wgpu::Features::SUBGROUP;
         let (device, queue) = adapter
             .request_device(&wgpu::DeviceDescriptor {

@@ -590,26 +590,31 @@ pub(crate) mod tests {
         }
     }
 
-    /// Subgroups on a weight that stays in storage (one wider than the device's texture
-    /// side would) runs its Registers fallback, with the same results.
+    /// A weight with more rows (N) than the device's texture side stays in storage, and
+    /// Subgroups runs its Registers fallback on it, with the same results.
     #[test]
-    fn subgroups_on_storage_weights_runs_the_registers_kernel() {
+    fn subgroups_on_a_weight_taller_than_a_texture_runs_the_registers_kernel() {
         let gpu = test_scenes::gpu();
         if !MatmulVariant::Subgroups.runs_on(gpu) {
             eprintln!("no 8-lane subgroups on {}: nothing to test", gpu.report.name);
             return;
         }
         let kernel = Matmul::with_variant(gpu, MatmulVariant::Subgroups).unwrap();
-        let case = Case::new(77, 68, 130);
-        let storage = MatmulWeight::Buffer(gpu.upload("weight", &case.weight).unwrap());
-        let tol = 2e-5 * 68f32.sqrt();
-        let got = run_with_weight(&kernel, &case, "store", &storage);
+        let case = Case::new(5, 4, gpu.report.max_texture_side + 1);
+        let MatmulShape { inner, cols, .. } = case.shape;
+        let w = kernel.upload_weight(gpu, "tall weight", &case.weight, cols, inner).unwrap();
+        assert!(matches!(w, MatmulWeight::Buffer(_)), "{cols} rows cannot be texels");
+        let tol = 2e-5 * 4f32.sqrt();
+        let got = run_with_weight(&kernel, &case, "store", &w);
         assert_close("Subgroups on storage weights", &got, &case.product(), tol, tol);
     }
 
     #[test]
     fn shapes_that_do_not_fit_are_refused_with_the_reason() {
         let gpu = test_scenes::gpu();
+        let side = gpu.report.max_texture_side;
+        let wide = gpu.upload_texels("too wide", &vec![0.0; 4 * (side as usize + 1)], side + 1, 1);
+        assert!(matches!(wide, Err(GpuError::TensorTooLarge { .. })), "texels wider than {side}");
         if MatmulVariant::Subgroups.runs_on(gpu) {
             // Texels of another shape than the product's.
             let kernel = Matmul::with_variant(gpu, MatmulVariant::Subgroups).unwrap();
