@@ -49,7 +49,8 @@ impl ConvCase {
 pub fn base_cases(views: u32) -> Vec<ConvCase> {
     let image = ImageShape { batch: views, height: 476, width: 644 };
     let quarter = ImageShape { batch: views, height: 119, width: 161 };
-    // The head's level sizes: the 34 x 46 patch grid, and 4x it (level 1, refinenet1).
+    // The head's level sizes: the 34 x 46 patch grid, and 4x it (level 1: refinenet1's
+    // units, refinenet2's out_conv).
     let grid = ImageShape { batch: views, height: 34, width: 46 };
     let level1 = ImageShape { batch: views, height: 136, width: 184 };
     let plain = ConvCase {
@@ -118,10 +119,10 @@ pub fn base_cases(views: u32) -> Vec<ConvCase> {
             ..plain
         },
         ConvCase {
-            name: "DPT projects.3 1x1 1536→768 @34x46",
-            input: grid,
-            in_channels: 1536,
-            out_channels: 768,
+            name: "DPT refinenet2 out_conv 1x1 128→128 @136x184",
+            input: level1,
+            in_channels: 128,
+            out_channels: 128,
             kernel: 1,
             stride: 1,
             ..plain
