@@ -19,6 +19,7 @@
 use crate::Shader;
 use bytemuck::{Pod, Zeroable};
 use s2smvs_runtime::{Gpu, GpuError, KernelProfile, Tensor, Texels};
+use std::sync::OnceLock;
 
 // Mirrors of the WGSL constants that shape the dispatch.
 const BLOCK_ROWS: u64 = 32;
@@ -218,6 +219,10 @@ struct MatmulParams {
 
 pub struct Matmul {
     shader: Shader,
+    /// Subgroups only: the Registers kernel, for weights that cannot be texels, compiled
+    /// by [`Matmul::upload_weight`] when it first keeps a weight in storage (never at
+    /// the network's shapes; a cold lavapipe compile of a matmul kernel takes seconds).
+    fallback: OnceLock<Shader>,
     variant: MatmulVariant,
     /// Bound in place of an absent bias or gamma (never read).
     unused: Tensor,
@@ -232,14 +237,9 @@ impl Matmul {
     /// A given variant, whatever the adapter's profile (tests force each); Subgroups is
     /// refused (`GpuError::Unsupported`) where [`MatmulVariant::runs_on`] says no.
     pub fn with_variant(gpu: &Gpu, variant: MatmulVariant) -> Result<Self, GpuError> {
-        // Subgroups falls back to the Registers kernel (compiled in the same module) for
-        // weights that exceed the device's texture side.
-        let entries: &[&'static str] = match variant {
-            MatmulVariant::Subgroups => &["matmul_subgroups", "matmul_registers"],
-            _ => &[variant.entry()],
-        };
         Ok(Matmul {
-            shader: Shader::new(gpu, variant.file(), entries)?,
+            shader: Shader::new(gpu, variant.file(), &[variant.entry()])?,
+            fallback: OnceLock::new(),
             variant,
             unused: gpu.zeros("matmul unused", 16)?,
         })
@@ -251,7 +251,7 @@ impl Matmul {
 
     /// The weight `[rows = N, inner = K]` (row-major `data`) in the form this variant
     /// reads: texels for Subgroups where K is a multiple of 4 and the texture fits the
-    /// device, storage otherwise.
+    /// device, storage otherwise (for Subgroups, run by its Registers fallback).
     pub fn upload_weight(
         &self,
         gpu: &Gpu,
@@ -261,14 +261,16 @@ impl Matmul {
         inner: u32,
     ) -> Result<MatmulWeight, GpuError> {
         assert_eq!(data.len() as u64, rows as u64 * inner as u64, "{name}: weight [{rows}, {inner}]");
-        let texels = self.variant == MatmulVariant::Subgroups
-            && inner.is_multiple_of(4)
-            && gpu.texels_fit(inner / 4, rows);
-        Ok(if texels {
-            MatmulWeight::Texels(gpu.upload_texels(name, data, inner / 4, rows)?)
-        } else {
-            MatmulWeight::Buffer(gpu.upload(name, data)?)
-        })
+        let subgroups = self.variant == MatmulVariant::Subgroups;
+        if subgroups && inner.is_multiple_of(4) && gpu.texels_fit(inner / 4, rows) {
+            return Ok(MatmulWeight::Texels(gpu.upload_texels(name, data, inner / 4, rows)?));
+        }
+        if subgroups && self.fallback.get().is_none() {
+            // Set at most once: `&self` may be shared, and a racing compile is only waste.
+            let _ =
+                self.fallback.set(Shader::new(gpu, MatmulVariant::Registers.file(), &["matmul_registers"])?);
+        }
+        Ok(MatmulWeight::Buffer(gpu.upload(name, data)?))
     }
 
     /// GFLOP/s of `shape` with a bias (zero inputs; the arithmetic does not depend on
@@ -417,8 +419,18 @@ impl Matmul {
         let entry = variant.entry();
         match variant {
             MatmulVariant::Registers => {
+                let shader = match self.variant {
+                    MatmulVariant::Subgroups => self.fallback.get().ok_or_else(|| ShapeError {
+                        kernel: "matmul",
+                        message: format!(
+                            "`{}` is a storage weight for the Subgroups variant: upload it with Matmul::upload_weight",
+                            weight.name()
+                        ),
+                    })?,
+                    _ => &self.shader,
+                };
                 let blocks = m.div_ceil(BLOCK_ROWS) * n.div_ceil(BLOCK_COLS);
-                self.shader.dispatch(gpu, pass, entry, &bindings, blocks);
+                shader.dispatch(gpu, pass, entry, &bindings, blocks);
             }
             MatmulVariant::Tiled => {
                 let groups = [tiles[0] as u32, tiles[1] as u32, 1];
@@ -621,10 +633,15 @@ pub(crate) mod tests {
             let w = kernel.upload_weight(gpu, "weight", &[0.0; 6 * 8], 6, 8).unwrap();
             let x = gpu.zeros("x", 4 * 6 * 12).unwrap();
             let y = gpu.zeros("y", 4 * 6 * 6).unwrap();
+            // A storage weight made around upload_weight: no fallback kernel to run it.
+            let stray = MatmulWeight::Buffer(gpu.zeros("stray weight", 4 * 6 * 8).unwrap());
             run(gpu, |pass| {
                 let wider = MatmulShape { rows: 6, inner: 12, cols: 6 };
                 let e = kernel.encode(gpu, pass, wider, &x, &w, None, Epilogue::Store, &y).unwrap_err();
                 assert!(e.message.contains("2x6 texels") && e.message.contains("3x6"), "{e}");
+                let shape = MatmulShape { rows: 6, inner: 8, cols: 6 };
+                let e = kernel.encode(gpu, pass, shape, &x, &stray, None, Epilogue::Store, &y).unwrap_err();
+                assert!(e.message.contains("`stray weight`") && e.message.contains("upload_weight"), "{e}");
             });
         }
         let kernel = Matmul::with_variant(gpu, MatmulVariant::Tiled).unwrap();
