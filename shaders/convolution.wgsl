@@ -235,22 +235,35 @@ fn quad_store(q: Quad, j: u32, slice: u32, channel0: u32, sums: mat4x4<f32>) {
     }
 }
 
-@compute @workgroup_size(WORKGROUP)
-fn conv2d_blocked(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
-                  @builtin(num_workgroups) groups: vec3<u32>) {
-    let group = wid.x + wid.y * groups.x;
-    let channel_blocks = (params.channel_vecs + BLOCK_VECS - 1u) / BLOCK_VECS;
+// The (slice, tile of WORKGROUP·BLOCK_PIXELS grid pixels, channel block of `block_vecs`
+// vec4) of workgroup `group`, channel block fastest so that neighbouring workgroups share
+// the input tile; slice ≥ params.slices past the last workgroup.
+struct BlockedTile {
+    slice: u32,
+    first_pixel: u32,
+    channel_block: u32,
+}
+
+fn blocked_tile(group: u32, block_vecs: u32) -> BlockedTile {
+    let channel_blocks = (params.channel_vecs + block_vecs - 1u) / block_vecs;
     let tile_pixels = WORKGROUP * BLOCK_PIXELS;
     let grid_pixels = params.batch * params.grid_height * params.grid_width;
     let pixel_tiles = (grid_pixels + tile_pixels - 1u) / tile_pixels;
-    let channel_block = group % channel_blocks;
     let tile = (group / channel_blocks) % pixel_tiles;
-    let slice = group / (channel_blocks * pixel_tiles);
+    return BlockedTile(group / (channel_blocks * pixel_tiles), tile * tile_pixels, group % channel_blocks);
+}
+
+@compute @workgroup_size(WORKGROUP)
+fn conv2d_blocked(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
+                  @builtin(num_workgroups) groups: vec3<u32>) {
+    let t = blocked_tile(wid.x + wid.y * groups.x, BLOCK_VECS);
+    let slice = t.slice;
+    let channel_block = t.channel_block;
     if (slice >= params.slices) {
         return;
     }
-    let qa = quad(tile * tile_pixels + lid.x);
-    let qb = quad(tile * tile_pixels + 4u * WORKGROUP + lid.x);
+    let qa = quad(t.first_pixel + lid.x);
+    let qb = quad(t.first_pixel + 4u * WORKGROUP + lid.x);
     let in_plane = params.in_height * params.in_width;
     let relu_in = has(RELU_INPUT);
     var acc0 = mat4x4<f32>();

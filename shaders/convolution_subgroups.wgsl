@@ -95,20 +95,15 @@ fn block_store(q: Quad, slice: u32, channel0: u32, sums: BlockSums) {
 fn conv2d_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
                     @builtin(num_workgroups) groups: vec3<u32>,
                     @builtin(subgroup_invocation_id) lane: u32) {
-    let group = wid.x + wid.y * groups.x;
-    let channel_blocks = (params.channel_vecs + SUBGROUP_VECS - 1u) / SUBGROUP_VECS;
-    let tile_pixels = WORKGROUP * BLOCK_PIXELS;
-    let grid_pixels = params.batch * params.grid_height * params.grid_width;
-    let pixel_tiles = (grid_pixels + tile_pixels - 1u) / tile_pixels;
-    let channel_block = group % channel_blocks;
-    let tile = (group / channel_blocks) % pixel_tiles;
-    let slice = group / (channel_blocks * pixel_tiles);
+    let t = blocked_tile(wid.x + wid.y * groups.x, SUBGROUP_VECS);
+    let slice = t.slice;
+    let channel_block = t.channel_block;
     // The same for the whole workgroup: no subgroup is split.
     if (slice >= params.slices) {
         return;
     }
-    let qa = quad(tile * tile_pixels + lid.x);
-    let qb = quad(tile * tile_pixels + 4u * WORKGROUP + lid.x);
+    let qa = quad(t.first_pixel + lid.x);
+    let qb = quad(t.first_pixel + 4u * WORKGROUP + lid.x);
     let in_plane = params.in_height * params.in_width;
     let relu_in = has(RELU_INPUT);
     var sums_a: BlockSums;

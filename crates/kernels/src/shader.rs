@@ -39,6 +39,11 @@ const DEPENDENCIES: &[(&str, &[&str])] = &[
 pub const SUBGROUP_SOURCES: &[(&str, u32)] =
     &[("matmul_subgroups.wgsl", 8), ("attention_subgroups.wgsl", 8), ("convolution_subgroups.wgsl", 8)];
 
+/// The subgroup size `file` assumes, if it uses subgroups.
+fn subgroup_lanes(file: &str) -> Option<u32> {
+    SUBGROUP_SOURCES.iter().find(|(name, _)| *name == file).map(|(_, lanes)| *lanes)
+}
+
 /// Threads per workgroup of every 1D kernel (`WORKGROUP` in common.wgsl).
 pub const WORKGROUP: u64 = 64;
 
@@ -75,10 +80,7 @@ impl Shader {
     /// Whether `file` can run on `gpu`: every family can, except those using subgroups
     /// where the device's subgroups are not the size they assume.
     pub fn supported(gpu: &Gpu, file: &str) -> bool {
-        SUBGROUP_SOURCES
-            .iter()
-            .find(|(name, _)| *name == file)
-            .is_none_or(|(_, lanes)| gpu.report.subgroup_lanes == Some(*lanes))
+        subgroup_lanes(file).is_none_or(|lanes| gpu.report.subgroup_lanes == Some(lanes))
     }
 
     pub fn new(gpu: &Gpu, file: &str, entries: &[&'static str]) -> Result<Shader, GpuError> {
@@ -92,11 +94,11 @@ impl Shader {
     /// taken costs neither time nor registers.
     pub fn with_variants(gpu: &Gpu, file: &str, variants: &[Variant]) -> Result<Shader, GpuError> {
         if !Self::supported(gpu, file) {
-            let lanes = SUBGROUP_SOURCES.iter().find(|(name, _)| *name == file).map_or(0, |(_, l)| *l);
             return Err(GpuError::Unsupported {
                 kernel: file.to_string(),
                 needs: format!(
-                    "subgroups of exactly {lanes} lanes (device: {:?})",
+                    "subgroups of exactly {} lanes (device: {:?})",
+                    subgroup_lanes(file).unwrap_or_default(),
                     gpu.report.subgroup_lanes
                 ),
             });
@@ -202,7 +204,7 @@ mod tests {
                     .map(|_| ())
                     .map_err(|e| format!("{file}: {e:?}"))
             };
-            if SUBGROUP_SOURCES.iter().any(|(name, _)| name == file) {
+            if subgroup_lanes(file).is_some() {
                 validate(naga::valid::Capabilities::SUBGROUP).unwrap();
                 // Listed for a reason: without the capability it must be refused.
                 assert!(validate(naga::valid::Capabilities::empty()).is_err(), "{file} uses no subgroups");

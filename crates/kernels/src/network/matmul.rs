@@ -160,13 +160,6 @@ impl MatmulWeight {
             MatmulWeight::Texels(t) => &t.name,
         }
     }
-
-    pub fn bytes(&self) -> u64 {
-        match self {
-            MatmulWeight::Buffer(t) => t.bytes,
-            MatmulWeight::Texels(t) => t.bytes,
-        }
-    }
 }
 
 /// `M x K` times `(N x K)ᵀ`.
@@ -331,7 +324,7 @@ impl Matmul {
         require_elements("matmul", x, (offsets.x as u64 + m) * k, "x [M, K] from its row offset")?;
         // The kernel that runs: Subgroups reads texel weights, and runs its Registers
         // fallback on storage ones.
-        let entry = match (self.variant, weight) {
+        let kernel = match (self.variant, weight) {
             (MatmulVariant::Subgroups, MatmulWeight::Texels(t)) => {
                 if (t.width, t.height) != (inner / 4, cols) {
                     return Err(ShapeError {
@@ -387,7 +380,7 @@ impl Matmul {
         }
         let tiles = [n.div_ceil(TILE), m.div_ceil(TILE)];
         let limit = gpu.report.max_workgroups_per_dimension as u64;
-        if entry == MatmulVariant::Tiled && tiles.iter().any(|t| *t > limit) {
+        if kernel == MatmulVariant::Tiled && tiles.iter().any(|t| *t > limit) {
             return Err(ShapeError {
                 kernel: "matmul",
                 message: format!("tiles {tiles:?} exceed {limit} per dimension"),
@@ -415,9 +408,8 @@ impl Matmul {
             (4, gamma.unwrap_or(&self.unused).binding()),
             (5, y.binding()),
         ];
-        let variant = entry;
-        let entry = variant.entry();
-        match variant {
+        let entry = kernel.entry();
+        match kernel {
             MatmulVariant::Registers => {
                 let shader = match self.variant {
                     MatmulVariant::Subgroups => self.fallback.get().ok_or_else(|| ShapeError {
@@ -646,12 +638,16 @@ pub(crate) mod tests {
         }
         let kernel = Matmul::with_variant(gpu, MatmulVariant::Tiled).unwrap();
         let x = gpu.zeros("x", 4 * 6 * 8).unwrap();
+        let texels = MatmulWeight::Texels(gpu.upload_texels("texel weight", &[0.0; 6 * 8], 2, 6).unwrap());
         let w = MatmulWeight::Buffer(gpu.zeros("weight", 4 * 6 * 8).unwrap());
         let y = gpu.zeros("y", 4 * 6 * 6).unwrap();
         run(gpu, |pass| {
             let odd = MatmulShape { rows: 6, inner: 6, cols: 6 };
             let e = kernel.encode(gpu, pass, odd, &x, &w, None, Epilogue::Store, &y).unwrap_err();
             assert!(e.message.contains("multiple of 4"), "{e}");
+            let fits = MatmulShape { rows: 6, inner: 8, cols: 6 };
+            let e = kernel.encode(gpu, pass, fits, &x, &texels, None, Epilogue::Store, &y).unwrap_err();
+            assert!(e.message.contains("`texel weight` is texels") && e.message.contains("Tiled"), "{e}");
             let big = MatmulShape { rows: 7, inner: 8, cols: 6 };
             let e = kernel.encode(gpu, pass, big, &x, &w, None, Epilogue::Store, &y).unwrap_err();
             assert!(e.message.contains("`x`"), "{e}");
