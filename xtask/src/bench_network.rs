@@ -1,6 +1,7 @@
 //! The network forward at a configuration's full size, stage by stage: seconds, the
 //! FLOP each stage does by the architecture's count, GFLOP/s, and peak GPU memory, for
-//! several view counts (memory must grow linearly: no (V·N)² buffers).
+//! several view counts (memory must grow linearly: no (V·N)² buffers). With
+//! `--kernel-profile`, also the time per kernel entry point from GPU timestamps.
 
 use crate::{flag, size};
 use s2smvs::network::{stage_totals, NetworkGpu};
@@ -75,6 +76,7 @@ pub fn run(args: &[String]) -> Result<(), String> {
         .split(',')
         .map(|v| v.parse().map_err(|e| format!("--views: {e}")))
         .collect::<Result<_, _>>()?;
+    let kernel_profile = args.iter().any(|a| a == "--kernel-profile");
     let gpu = Gpu::new().map_err(|e| e.to_string())?;
     println!("adapter: {}", gpu.report);
     // The adapter's own ceiling, measured in this process (the CPUs may be shared).
@@ -86,6 +88,9 @@ pub fn run(args: &[String]) -> Result<(), String> {
     drop(model);
     let weights = gpu.memory().current;
     println!("resident weights: {:.0} MiB", weights as f64 / MIB);
+    if kernel_profile {
+        gpu.start_kernel_profile().map_err(|e| e.to_string())?;
+    }
     let mut runs = Vec::new();
     for v in views {
         let scene = render(&SceneSpec { views: v, width, height, seed: 1 });
@@ -115,11 +120,30 @@ pub fn run(args: &[String]) -> Result<(), String> {
             run.total,
             run.peak as f64 / MIB
         );
+        if kernel_profile {
+            print_kernel_profile(&gpu, run.total);
+        }
         runs.push(run);
         // After every run, so that a long series stopped early still leaves its table.
         print_tables(&runs, weights, peak);
     }
     Ok(())
+}
+
+/// Time per kernel entry point over one forward, longest first, and its share of the
+/// forward's wall time (the rest is the host: recording, submission, readback).
+fn print_kernel_profile(gpu: &Gpu, total: f64) {
+    let (kernels, untimed) = gpu.take_kernel_profile();
+    let timed: f64 = kernels.iter().map(|k| k.seconds).sum();
+    println!("\nseconds per kernel ({timed:.2} s of {total:.2} s in timed dispatches)");
+    println!("{:<28} {:<32} {:>10} {:>10} {:>7}", "file", "pipeline", "dispatches", "seconds", "share");
+    for k in &kernels {
+        let share = 100.0 * k.seconds / total;
+        println!("{:<28} {:<32} {:>10} {:>10.3} {share:>6.1}%", k.file, k.pipeline, k.dispatches, k.seconds);
+    }
+    if untimed > 0 {
+        println!("{untimed} dispatches untimed (past the timestamps one stage holds)");
+    }
 }
 
 /// Seconds and GFLOP/s per stage (GFLOP by the architecture's count; stages without

@@ -16,7 +16,7 @@ tasks:
         the network's convolution and pooling kernels at base-config shapes (GFLOP/s)
   bench-kernels [--views N] [--global-tokens N] [--repeats N] [--both-variants]
         matmul and fused attention at ViT-B shapes next to the adapter's FMA peak (GFLOP/s)
-  bench-network [--config base|tiny] [--size HxW] [--views 2,4,8,16]
+  bench-network [--config base|tiny] [--size HxW] [--views 2,4,8,16] [--kernel-profile]
         the network forward with random weights: a table of seconds, GFLOP/s and peak
         memory per stage and per view for each view count, next to the FMA peak
   init-weights --config tiny|base --seed N --out FILE

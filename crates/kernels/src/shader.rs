@@ -57,6 +57,8 @@ pub struct Variant {
 /// One kernel family compiled on a device: its entry points as compute pipelines
 /// whose bind group layouts are derived from the shader.
 pub struct Shader {
+    /// The family's file, which names its kernels in the kernel profile.
+    file: &'static str,
     pipelines: Vec<(&'static str, wgpu::ComputePipeline)>,
 }
 
@@ -125,12 +127,13 @@ impl Shader {
                     (v.label, pipeline)
                 })
                 .collect();
-            Shader { pipelines }
+            let file = SOURCES.iter().find(|(name, _)| *name == file).map_or("unlisted", |(name, _)| *name);
+            Shader { file, pipelines }
         })
     }
 
-    fn pipeline(&self, entry: &str) -> &wgpu::ComputePipeline {
-        &self.pipelines.iter().find(|(name, _)| *name == entry).expect("entry compiled in Shader::new").1
+    fn pipeline(&self, entry: &str) -> &(&'static str, wgpu::ComputePipeline) {
+        self.pipelines.iter().find(|(name, _)| *name == entry).expect("entry compiled in Shader::new")
     }
 
     /// Binds `resources` (binding index, resource) for the pipeline labelled `entry` and dispatches one
@@ -159,7 +162,7 @@ impl Shader {
         resources: &[(u32, wgpu::BindingResource<'_>)],
         groups: [u32; 3],
     ) {
-        let pipeline = self.pipeline(entry);
+        let (label, pipeline) = self.pipeline(entry);
         let entries: Vec<wgpu::BindGroupEntry<'_>> = resources
             .iter()
             .map(|(binding, resource)| wgpu::BindGroupEntry { binding: *binding, resource: resource.clone() })
@@ -169,10 +172,9 @@ impl Shader {
             layout: &pipeline.get_bind_group_layout(0),
             entries: &entries,
         });
-        let [x, y, z] = groups;
         pass.set_pipeline(pipeline);
         pass.set_bind_group(0, &bind_group, &[]);
-        pass.dispatch_workgroups(x, y, z);
+        gpu.dispatch_workgroups(pass, (self.file, label), groups);
     }
 }
 
@@ -212,5 +214,65 @@ mod tests {
                 validate(naga::valid::Capabilities::empty()).unwrap();
             }
         }
+    }
+
+    /// The kernel profile counts every dispatch under its file and pipeline, across
+    /// stages, with positive times; past the timestamps one stage holds (2048 dispatches)
+    /// the rest are counted untimed, and taking the profile resets it.
+    #[test]
+    fn kernel_profile_times_every_dispatch_by_file_and_pipeline() {
+        use crate::network::elementwise::Elementwise;
+        // A device of its own: the shared test device must not be profiled.
+        let gpu = Gpu::new().unwrap();
+        gpu.start_kernel_profile().unwrap();
+        let kernel = Elementwise::new(&gpu).unwrap();
+        let (a, b) = (gpu.upload("a", &[1.0f32; 300]).unwrap(), gpu.upload("b", &[2.0f32; 300]).unwrap());
+        let mut schedule = s2smvs_runtime::Schedule::new(&gpu, false);
+        let mut stage = |accumulates: u32, gelus: u32| {
+            schedule
+                .stage("profiled", |pass| {
+                    for _ in 0..accumulates {
+                        kernel.accumulate(&gpu, pass, 300, &a, &b).unwrap();
+                    }
+                    for _ in 0..gelus {
+                        kernel.gelu(&gpu, pass, 300, &a).unwrap();
+                    }
+                    Ok(())
+                })
+                .unwrap()
+        };
+        stage(3, 2);
+        stage(1, 0);
+        let (times, untimed) = gpu.take_kernel_profile();
+        let count = |pipeline: &str| {
+            let t = times
+                .iter()
+                .find(|t| t.pipeline == pipeline)
+                .unwrap_or_else(|| panic!("{pipeline}: {times:?}"));
+            assert_eq!(t.file, "elementwise.wgsl");
+            assert!(t.seconds > 0.0 && t.seconds < 10.0, "{t:?}");
+            t.dispatches
+        };
+        assert_eq!(
+            (count("accumulate"), count("gelu_in_place"), times.len(), untimed),
+            (4, 2, 2, 0),
+            "{times:?}"
+        );
+        assert_eq!(gpu.take_kernel_profile(), (vec![], 0), "taken once");
+        // A stage that fails after some dispatches counts none of them.
+        let failed = s2smvs_runtime::Schedule::new(&gpu, false).stage("failing", |pass| {
+            kernel.accumulate(&gpu, pass, 300, &a, &b).unwrap();
+            Err::<(), _>(GpuError::Unsupported { kernel: "test".into(), needs: "nothing".into() })
+        });
+        assert!(failed.is_err());
+        stage(1, 0);
+        let (times, _) = gpu.take_kernel_profile();
+        assert_eq!((times.len(), times[0].dispatches), (1, 1), "{times:?}");
+        let before = gpu.read::<f32>(&a).unwrap()[299];
+        stage(2050, 0);
+        let (times, untimed) = gpu.take_kernel_profile();
+        assert_eq!((times.len(), times[0].dispatches, untimed), (1, 2048, 2));
+        let after = gpu.read::<f32>(&a).unwrap()[299];
+        assert!((after - before - 4100.0).abs() < 0.01, "every dispatch ran: {before} → {after}");
     }
 }

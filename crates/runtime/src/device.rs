@@ -1,6 +1,7 @@
+use crate::profile::{KernelProfiler, KernelTime};
 use crate::tensor::MemoryTracker;
 use crate::GpuError;
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, OnceLock};
 
 /// Which family of kernel variants suits the adapter. CPU rasterisers (lavapipe,
 /// llvmpipe, SwiftShader) run each invocation as SIMD lanes of a CPU thread: workgroup
@@ -64,6 +65,7 @@ pub struct Gpu {
     pub(crate) memory: Arc<MemoryTracker>,
     errors: Arc<Mutex<Vec<String>>>,
     lost: Arc<Mutex<Option<String>>>,
+    profiler: OnceLock<KernelProfiler>,
 }
 
 impl Gpu {
@@ -99,8 +101,12 @@ impl Gpu {
         // 128 MiB and buffers at 256 MiB, well below what real GPUs allow.
         let limits = adapter.limits();
         // Subgroups where offered: on lavapipe the network's matmul, attention and
-        // convolutions share loads across a subgroup's lanes.
-        let features = adapter.features() & wgpu::Features::SUBGROUP;
+        // convolutions share loads across a subgroup's lanes. Timestamps inside passes
+        // where offered, for the kernel profile (they cost nothing until it is started).
+        let features = adapter.features()
+            & (wgpu::Features::SUBGROUP
+                | wgpu::Features::TIMESTAMP_QUERY
+                | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES);
         let (device, queue) = adapter
             .request_device(&wgpu::DeviceDescriptor {
                 label: Some("s2s-mvs"),
@@ -144,7 +150,56 @@ impl Gpu {
         device.set_device_lost_callback(move |reason, message| {
             *flag.lock().unwrap_or_else(|p| p.into_inner()) = Some(format!("{reason:?}: {message}"));
         });
-        Gpu { device, queue, report, memory: Arc::new(MemoryTracker::default()), errors, lost }
+        Gpu {
+            device,
+            queue,
+            report,
+            memory: Arc::new(MemoryTracker::default()),
+            errors,
+            lost,
+            profiler: OnceLock::new(),
+        }
+    }
+
+    /// Times every kernel dispatch from now on, from GPU timestamps (see `profile`).
+    /// Needs timestamp queries inside passes, which `Gpu::new` requests where offered;
+    /// an application's device must have been created with them.
+    pub fn start_kernel_profile(&self) -> Result<(), GpuError> {
+        let needed = wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES;
+        if !self.device.features().contains(needed) {
+            return Err(GpuError::Unsupported {
+                kernel: "kernel profile".into(),
+                needs: "timestamp queries inside compute passes".into(),
+            });
+        }
+        self.checked("kernel profile", || self.profiler.get_or_init(|| KernelProfiler::new(self)))?;
+        Ok(())
+    }
+
+    /// Time per kernel entry point since the profile started or was last taken, longest
+    /// first, and the count of dispatches that went untimed (past the timestamps one
+    /// stage can hold). Empty when no profile was started.
+    pub fn take_kernel_profile(&self) -> (Vec<KernelTime>, u64) {
+        self.profiler.get().map(KernelProfiler::take).unwrap_or_default()
+    }
+
+    pub(crate) fn kernel_profiler(&self) -> Option<&KernelProfiler> {
+        self.profiler.get()
+    }
+
+    /// Dispatches `groups` workgroups of the bound pipeline, timed when profiling;
+    /// `kernel` (file, pipeline label) names it in the profile.
+    pub fn dispatch_workgroups(
+        &self,
+        pass: &mut wgpu::ComputePass<'_>,
+        kernel: (&'static str, &'static str),
+        groups: [u32; 3],
+    ) {
+        let slot = self.profiler.get().and_then(|p| p.open(pass, kernel));
+        pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
+        if let (Some(profiler), Some(slot)) = (self.profiler.get(), slot) {
+            profiler.close(pass, slot);
+        }
     }
 
     pub fn profile(&self) -> KernelProfile {

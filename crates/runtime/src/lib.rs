@@ -4,11 +4,13 @@
 
 mod device;
 mod error;
+mod profile;
 mod schedule;
 mod tensor;
 
 pub use device::{AdapterReport, Gpu, KernelProfile};
 pub use error::GpuError;
+pub use profile::KernelTime;
 pub use schedule::{dispatch_grid, Schedule, StageTiming};
 pub use tensor::{MemoryStats, PagedTensor, Tensor, Texels};
 pub use wgpu;

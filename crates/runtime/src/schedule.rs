@@ -56,10 +56,20 @@ impl<'g> Schedule<'g> {
                 });
                 record(&mut pass)
             };
+            if let Some(profiler) = gpu.kernel_profiler() {
+                profiler.resolve(&mut encoder);
+            }
             gpu.queue.submit([encoder.finish()]);
             result
-        })?;
-        let result = result?;
+        });
+        if let Some(profiler) = gpu.kernel_profiler() {
+            match &result {
+                Ok(Ok(_)) => profiler.collect(gpu)?,
+                // Its timestamps may not have been written: none of them counts.
+                _ => profiler.discard(),
+            }
+        }
+        let result = result??;
         if self.timed {
             gpu.wait()?;
         }

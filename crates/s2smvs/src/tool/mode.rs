@@ -11,16 +11,11 @@ use crate::{EngineError, Gpu, GpuError};
 use s2smvs_geometry::DepthRange;
 use std::path::Path;
 
+/// Both modes boxed: the engine is built once and moved about, and its variants differ
+/// widely in size.
 pub enum Engine {
-    Classical {
-        kernels: Classical,
-        settings: ClassicalSettings,
-    },
-    /// Boxed: the network's uploaded blocks dwarf the classical kernels.
-    Network {
-        network: Box<NetworkGpu>,
-        config: serde_json::Value,
-    },
+    Classical { kernels: Box<Classical>, settings: ClassicalSettings },
+    Network { network: Box<NetworkGpu>, config: serde_json::Value },
 }
 
 /// One chunk's results at processing size, `[V, H, W]` in the chunk's view order.
@@ -50,7 +45,7 @@ pub fn choose(gpu: &Gpu, weights: Option<&Path>) -> Result<Engine, ToolError> {
     }
     let kernels = Classical::new(gpu)
         .map_err(|source| ToolError::Engine { context: "compiling the classical kernels".into(), source })?;
-    Ok(Engine::Classical { kernels, settings: ClassicalSettings::default() })
+    Ok(Engine::Classical { kernels: Box::new(kernels), settings: ClassicalSettings::default() })
 }
 
 impl Engine {
