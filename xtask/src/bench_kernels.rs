@@ -11,6 +11,7 @@ use crate::flag;
 use s2smvs_kernels::network::attention::{Attention, AttentionShape, AttentionVariant};
 use s2smvs_kernels::network::elementwise::Elementwise;
 use s2smvs_kernels::network::matmul::{Matmul, MatmulShape, MatmulVariant};
+use s2smvs_kernels::KernelVariants;
 use s2smvs_runtime::{Gpu, GpuError};
 
 /// Tokens of one 476 x 644 view (34 x 46 patches).
@@ -38,7 +39,7 @@ fn measure(gpu: &Gpu, views: u32, global_tokens: u32, repeats: u32, both: bool) 
     println!("fma peak: {peak:.1} GFLOP/s");
 
     let native = MatmulVariant::for_gpu(gpu);
-    let others = MatmulVariant::ALL.into_iter().filter(|v| both && *v != native && v.runs_on(gpu));
+    let others = MatmulVariant::running(gpu).into_iter().filter(|v| both && *v != native);
     let all_rows = views * VIEW_TOKENS;
     for variant in std::iter::once(native).chain(others) {
         let matmul = Matmul::with_variant(gpu, variant)?;
@@ -62,7 +63,7 @@ fn measure(gpu: &Gpu, views: u32, global_tokens: u32, repeats: u32, both: bool) 
     }
 
     let native = AttentionVariant::for_gpu(gpu);
-    let others = AttentionVariant::ALL.into_iter().filter(|v| both && *v != native && v.runs_on(gpu));
+    let others = AttentionVariant::running(gpu).into_iter().filter(|v| both && *v != native);
     for variant in std::iter::once(native).chain(others) {
         let attention = Attention::with_variant(gpu, HEAD_DIM, variant)?;
         let frame = AttentionShape { batches: views, tokens: VIEW_TOKENS, heads: HEADS };

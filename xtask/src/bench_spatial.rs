@@ -12,6 +12,7 @@ use s2smvs_kernels::network::convolution::{
     conv_output_size, ConvVariant, Convolution, Fusion, ImageShape, OutputLayout,
 };
 use s2smvs_kernels::network::pooling::Pooling;
+use s2smvs_kernels::KernelVariants;
 use s2smvs_runtime::{Gpu, GpuError, Schedule, Tensor};
 use std::time::Instant;
 
@@ -240,7 +241,7 @@ pub fn measure(gpu: &Gpu, views: u32, both_variants: bool) -> Result<Vec<Measure
     let chosen = ConvVariant::for_gpu(gpu);
     let mut variants = vec![chosen];
     if both_variants {
-        variants.extend(ConvVariant::ALL.into_iter().filter(|v| *v != chosen && v.runs_on(gpu)));
+        variants.extend(ConvVariant::running(gpu).into_iter().filter(|v| *v != chosen));
     }
     let mut out = Vec::new();
     for case in base_cases(views) {

@@ -18,4 +18,4 @@ pub mod view_volumes;
 #[cfg(test)]
 mod test_scenes;
 
-pub use shader::{Shader, Variant, SOURCES};
+pub use shader::{KernelVariants, Shader, Variant, SOURCES};

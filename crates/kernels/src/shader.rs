@@ -1,4 +1,4 @@
-use s2smvs_runtime::{dispatch_grid, Gpu, GpuError};
+use s2smvs_runtime::{dispatch_grid, Gpu, GpuError, KernelProfile};
 
 const COMMON: &str = include_str!("../../../shaders/common.wgsl");
 
@@ -42,6 +42,44 @@ pub const SUBGROUP_SOURCES: &[(&str, u32)] =
 /// The subgroup size `file` assumes, if it uses subgroups.
 fn subgroup_lanes(file: &str) -> Option<u32> {
     SUBGROUP_SOURCES.iter().find(|(name, _)| *name == file).map(|(_, lanes)| *lanes)
+}
+
+/// The implementations of one heavy kernel family (matmul, attention, convolution):
+/// the same product computed for CPU rasterisers, for real GPUs, and for CPU
+/// rasterisers with 8-lane subgroups. Which of them runs where is decided here, once for
+/// every family.
+pub trait KernelVariants: Copy + PartialEq + std::fmt::Debug + 'static {
+    const ALL: [Self; 3];
+    /// Register-blocked with vec4 loads, no workgroup memory: CPU rasterisers, on which
+    /// workgroup memory and barriers cost more than they save.
+    const CPU: Self;
+    /// Tiles staged through workgroup memory: real GPUs.
+    const GPU: Self;
+    /// CPU's blocks with loads shared across a subgroup's lanes by broadcast.
+    const SUBGROUPS: Self;
+
+    /// The WGSL file of the variant's entry point.
+    fn file(self) -> &'static str;
+    fn entry(self) -> &'static str;
+
+    /// The fastest variant that runs on `gpu`.
+    fn for_gpu(gpu: &Gpu) -> Self {
+        match gpu.profile() {
+            KernelProfile::Cpu if Self::SUBGROUPS.runs_on(gpu) => Self::SUBGROUPS,
+            KernelProfile::Cpu => Self::CPU,
+            KernelProfile::Gpu => Self::GPU,
+        }
+    }
+
+    /// Whether the variant can run on `gpu` (the subgroup one needs 8-lane subgroups).
+    fn runs_on(self, gpu: &Gpu) -> bool {
+        Shader::supported(gpu, self.file())
+    }
+
+    /// Every variant that runs on `gpu` (tests and benchmarks run them all).
+    fn running(gpu: &Gpu) -> Vec<Self> {
+        Self::ALL.into_iter().filter(|v| v.runs_on(gpu)).collect()
+    }
 }
 
 /// Threads per workgroup of every 1D kernel (`WORKGROUP` in common.wgsl).

@@ -195,10 +195,13 @@ impl Gpu {
         kernel: (&'static str, &'static str),
         groups: [u32; 3],
     ) {
-        let slot = self.profiler.get().and_then(|p| p.open(pass, kernel));
-        pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
-        if let (Some(profiler), Some(slot)) = (self.profiler.get(), slot) {
-            profiler.close(pass, slot);
+        let [x, y, z] = groups;
+        match self.profiler.get().map(|p| (p, p.open(pass, kernel))) {
+            Some((profiler, Some(slot))) => {
+                pass.dispatch_workgroups(x, y, z);
+                profiler.close(pass, slot);
+            }
+            _ => pass.dispatch_workgroups(x, y, z),
         }
     }
 

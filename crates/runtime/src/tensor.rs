@@ -49,8 +49,9 @@ impl Tensor {
 }
 
 /// A named read-only 2D texture of rgba32float texels (4 f32 each), `height` rows of
-/// `width` texels: data that kernels fetch with `textureLoad`. On CPU rasterisers a texel
-/// fetch costs much less than a storage-buffer load of the same vec4.
+/// `width` texels: data that kernels fetch with `textureLoad`. On lavapipe a texel fetch
+/// is one vector load per lane, where a storage-buffer load of the same vec4 is a loop
+/// over the lanes with a bounds check per component.
 pub struct Texels {
     pub texture: wgpu::Texture,
     pub view: wgpu::TextureView,

@@ -15,9 +15,9 @@
 
 use super::matmul::{require_elements, ShapeError};
 use crate::shader::Variant;
-use crate::Shader;
+use crate::{KernelVariants, Shader};
 use bytemuck::{Pod, Zeroable};
-use s2smvs_runtime::{Gpu, GpuError, KernelProfile, Tensor};
+use s2smvs_runtime::{Gpu, GpuError, Tensor};
 
 // Mirrors of the WGSL constants that shape the dispatch.
 const QUERIES: u64 = 16;
@@ -48,23 +48,12 @@ pub enum AttentionVariant {
     Subgroups,
 }
 
-impl AttentionVariant {
-    pub const ALL: [AttentionVariant; 3] =
+impl KernelVariants for AttentionVariant {
+    const ALL: [AttentionVariant; 3] =
         [AttentionVariant::Registers, AttentionVariant::Tiled, AttentionVariant::Subgroups];
-
-    /// The fastest variant that runs on `gpu`.
-    pub fn for_gpu(gpu: &Gpu) -> Self {
-        match gpu.profile() {
-            KernelProfile::Cpu if AttentionVariant::Subgroups.runs_on(gpu) => AttentionVariant::Subgroups,
-            KernelProfile::Cpu => AttentionVariant::Registers,
-            KernelProfile::Gpu => AttentionVariant::Tiled,
-        }
-    }
-
-    /// Whether the variant can run on `gpu` (Subgroups needs 8-lane subgroups).
-    pub fn runs_on(self, gpu: &Gpu) -> bool {
-        Shader::supported(gpu, self.file())
-    }
+    const CPU: Self = AttentionVariant::Registers;
+    const GPU: Self = AttentionVariant::Tiled;
+    const SUBGROUPS: Self = AttentionVariant::Subgroups;
 
     fn file(self) -> &'static str {
         match self {
@@ -260,8 +249,7 @@ mod tests {
     /// Every variant this device runs (Subgroups on lavapipe, where CI runs).
     fn variants() -> Vec<AttentionVariant> {
         let gpu = test_scenes::gpu();
-        let runs: Vec<AttentionVariant> =
-            AttentionVariant::ALL.into_iter().filter(|v| v.runs_on(gpu)).collect();
+        let runs = AttentionVariant::running(gpu);
         eprintln!("attention variants tested on {}: {runs:?}", gpu.report.name);
         runs
     }

@@ -6,9 +6,9 @@
 //! [`Convolution::pack_conv_transpose2d`] from PyTorch layouts) into the GEMM layout
 //! every variant reads. The variant follows the adapter ([`ConvVariant::for_gpu`]).
 
-use crate::Shader;
+use crate::{KernelVariants, Shader};
 use bytemuck::{Pod, Zeroable};
-use s2smvs_runtime::{Gpu, GpuError, KernelProfile, Tensor};
+use s2smvs_runtime::{Gpu, GpuError, Tensor};
 
 const WORKGROUP: u64 = crate::shader::WORKGROUP;
 // Mirrors of the WGSL constants that shape the dispatch.
@@ -77,23 +77,12 @@ pub enum ConvVariant {
     Subgroups,
 }
 
-impl ConvVariant {
-    pub const ALL: [ConvVariant; 3] =
+impl KernelVariants for ConvVariant {
+    const ALL: [ConvVariant; 3] =
         [ConvVariant::RegisterBlocked, ConvVariant::WorkgroupTiled, ConvVariant::Subgroups];
-
-    /// The fastest variant that runs on `gpu`.
-    pub fn for_gpu(gpu: &Gpu) -> Self {
-        match gpu.profile() {
-            KernelProfile::Cpu if ConvVariant::Subgroups.runs_on(gpu) => ConvVariant::Subgroups,
-            KernelProfile::Cpu => ConvVariant::RegisterBlocked,
-            KernelProfile::Gpu => ConvVariant::WorkgroupTiled,
-        }
-    }
-
-    /// Whether the variant can run on `gpu` (Subgroups needs 8-lane subgroups).
-    pub fn runs_on(self, gpu: &Gpu) -> bool {
-        Shader::supported(gpu, self.file())
-    }
+    const CPU: Self = ConvVariant::RegisterBlocked;
+    const GPU: Self = ConvVariant::WorkgroupTiled;
+    const SUBGROUPS: Self = ConvVariant::Subgroups;
 
     fn file(self) -> &'static str {
         match self {
@@ -109,7 +98,9 @@ impl ConvVariant {
             ConvVariant::Subgroups => "conv2d_subgroups",
         }
     }
+}
 
+impl ConvVariant {
     /// Workgroups covering `p`, in the order the entry point decomposes its index.
     fn workgroups(self, p: &ConvParams) -> u64 {
         let pixels = p.batch as u64 * p.grid_height as u64 * p.grid_width as u64;
@@ -432,7 +423,7 @@ mod tests {
     /// Every variant this device runs (Subgroups on lavapipe, where CI runs).
     fn variants() -> Vec<ConvVariant> {
         let gpu = test_scenes::gpu();
-        let runs: Vec<ConvVariant> = ConvVariant::ALL.into_iter().filter(|v| v.runs_on(gpu)).collect();
+        let runs = ConvVariant::running(gpu);
         eprintln!("convolution variants tested on {}: {runs:?}", gpu.report.name);
         runs
     }

@@ -16,9 +16,9 @@
 //! [`ShapeError`] and [`seconds_per_run`] serve the attention, normalization and
 //! elementwise bindings too.
 
-use crate::Shader;
+use crate::{KernelVariants, Shader};
 use bytemuck::{Pod, Zeroable};
-use s2smvs_runtime::{Gpu, GpuError, KernelProfile, Tensor, Texels};
+use s2smvs_runtime::{Gpu, GpuError, Tensor, Texels};
 use std::sync::OnceLock;
 
 // Mirrors of the WGSL constants that shape the dispatch.
@@ -110,23 +110,12 @@ pub enum MatmulVariant {
     Subgroups,
 }
 
-impl MatmulVariant {
-    pub const ALL: [MatmulVariant; 3] =
+impl KernelVariants for MatmulVariant {
+    const ALL: [MatmulVariant; 3] =
         [MatmulVariant::Registers, MatmulVariant::Tiled, MatmulVariant::Subgroups];
-
-    /// The fastest variant that runs on `gpu`.
-    pub fn for_gpu(gpu: &Gpu) -> Self {
-        match gpu.profile() {
-            KernelProfile::Cpu if MatmulVariant::Subgroups.runs_on(gpu) => MatmulVariant::Subgroups,
-            KernelProfile::Cpu => MatmulVariant::Registers,
-            KernelProfile::Gpu => MatmulVariant::Tiled,
-        }
-    }
-
-    /// Whether the variant can run on `gpu` (Subgroups needs 8-lane subgroups).
-    pub fn runs_on(self, gpu: &Gpu) -> bool {
-        Shader::supported(gpu, self.file())
-    }
+    const CPU: Self = MatmulVariant::Registers;
+    const GPU: Self = MatmulVariant::Tiled;
+    const SUBGROUPS: Self = MatmulVariant::Subgroups;
 
     fn file(self) -> &'static str {
         match self {
@@ -525,7 +514,7 @@ pub(crate) mod tests {
     /// Every variant this device runs (Subgroups on lavapipe, where CI runs).
     fn kernels() -> Vec<Matmul> {
         let gpu = test_scenes::gpu();
-        let runs: Vec<MatmulVariant> = MatmulVariant::ALL.into_iter().filter(|v| v.runs_on(gpu)).collect();
+        let runs = MatmulVariant::running(gpu);
         eprintln!("matmul variants tested on {}: {runs:?}", gpu.report.name);
         runs.into_iter().map(|v| Matmul::with_variant(gpu, v).unwrap()).collect()
     }
