@@ -7,17 +7,18 @@
 // Why subgroups: in attention_registers every lane of a subgroup walks the same keys of
 // the same head and loads each key and value itself, and on lavapipe each storage load
 // is a scalar loop over the lanes. Here the 8 lanes of a subgroup serve 8 neighbouring
-// blocks of QUERIES queries of one (sequence, head); for every 8 keys each lane loads
+// blocks of LANE_QUERIES = 20 queries of one (sequence, head); for every 8 keys each lane loads
 // one key and its value, and subgroupBroadcast (a register shuffle) hands them to all
 // lanes: a key is loaded once per subgroup instead of once per lane. The online softmax
 // takes four keys per step (attention.wgsl's takes two), so each query's accumulator is
 // rescaled, loaded and stored once per four keys. Measured on lavapipe at ViT-B shapes:
-// four keys per step ~15% faster than two, eight slower; 16 queries per lane faster
-// than 8.
+// four keys per step ~15% faster than two, eight slower; 20 queries per lane ~7% faster
+// than 16 (and than 24, which pads a 1564-token frame to 9 blocks of 192), 12 slower.
+// A 160-query subgroup block wastes 2% of a frame, 16's 128 wasted 6%.
 //
 // Bindings: those of attention.wgsl. Dispatch: one subgroup per (sequence, head, 8 query
 // blocks), folded 1D over whole workgroups:
-// ceil(batches·heads·ceil(ceil(tokens/16)/8)·8 / 64) workgroups of 64. The host picks
+// ceil(batches·heads·ceil(ceil(tokens/20)/8)·8 / 64) workgroups of 64. The host picks
 // this variant only where the device has subgroups of exactly 8 lanes.
 
 const SUBGROUP_LANES: u32 = 8u;
@@ -47,12 +48,15 @@ fn head_from(h: Head, lane: u32) -> Head {
     return r;
 }
 
-// A lane's QUERIES = 16 queries (attention_registers' four groups).
+// A lane's LANE_QUERIES = 20 queries: five of attention_registers' groups of four.
+const LANE_QUERIES: u32 = 20u;
+
 struct Queries {
     g0: QueryGroup,
     g1: QueryGroup,
     g2: QueryGroup,
     g3: QueryGroup,
+    g4: QueryGroup,
 }
 
 // acc·c + Σ_i p_i·v_i over four keys, column by column.
@@ -97,18 +101,18 @@ fn attend4_group(g: QueryGroup, keys: Keys4, valid: vec4<bool>) -> QueryGroup {
 }
 
 // Keys j0 + t … j0 + t + 3 (held by lanes t … t + 3, `t` a constant) for all 16
-// queries; keys past the sequence are left out. `j0 + t < n` is the same on every lane,
-// so the branch keeps the subgroup together.
+// queries. Keys past the sequence weigh exactly 0 (attend4), even where all four are:
+// key j0 < n came first in this loop iteration, so the running max is a real score by
+// then and the state passes through unchanged (c = 1, p = 0). No branch skips such a
+// quad: lavapipe runs both sides of every branch under a lane mask, so the skip only
+// added a masked write of all 20 queries' state (measured ~10% slower).
 fn attend_quad(qs: Queries, keys: Head, values: Head, t: u32, j0: u32, n: u32) -> Queries {
-    if (j0 + t >= n) {
-        return qs;
-    }
     let valid = vec4(j0 + t) + vec4(0u, 1u, 2u, 3u) < vec4(n);
     let k = Keys4(head_from(keys, t), head_from(keys, t + 1u), head_from(keys, t + 2u), head_from(keys, t + 3u),
                   head_from(values, t), head_from(values, t + 1u), head_from(values, t + 2u),
                   head_from(values, t + 3u));
     return Queries(attend4_group(qs.g0, k, valid), attend4_group(qs.g1, k, valid), attend4_group(qs.g2, k, valid),
-                   attend4_group(qs.g3, k, valid));
+                   attend4_group(qs.g3, k, valid), attend4_group(qs.g4, k, valid));
 }
 
 @compute @workgroup_size(WORKGROUP)
@@ -117,7 +121,7 @@ fn attention_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_inv
                        @builtin(subgroup_invocation_id) lane: u32) {
     let subgroup = thread_index(wid, lid, groups) / SUBGROUP_LANES;
     let n = params.tokens;
-    let blocks = (n + QUERIES - 1u) / QUERIES;
+    let blocks = (n + LANE_QUERIES - 1u) / LANE_QUERIES;
     let subgroup_blocks = (blocks + SUBGROUP_LANES - 1u) / SUBGROUP_LANES;
     // Every lane of a subgroup has the same head and sequence. Subgroups past the end redo
     // the last (sequence, head) and store nothing; lanes past the last block redo its
@@ -126,9 +130,10 @@ fn attention_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_inv
     let sequence = min(subgroup / (subgroup_blocks * params.heads), params.batches - 1u);
     let stores = subgroup < params.batches * params.heads * subgroup_blocks;
     let first = sequence * n;
-    let token = ((subgroup % subgroup_blocks) * SUBGROUP_LANES + lane) * QUERIES;
+    let token = ((subgroup % subgroup_blocks) * SUBGROUP_LANES + lane) * LANE_QUERIES;
     var qs = Queries(start_group(first, token, head), start_group(first, token + 4u, head),
-                     start_group(first, token + 8u, head), start_group(first, token + 12u, head));
+                     start_group(first, token + 8u, head), start_group(first, token + 12u, head),
+                     start_group(first, token + 16u, head));
     for (var j0 = 0u; j0 < n; j0 += SUBGROUP_LANES) {
         let key = head_offset(first + min(j0 + lane, n - 1u), head);
         let keys = load_head(K, key);
@@ -141,5 +146,6 @@ fn attention_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_inv
         finish_group(first, token + 4u, head, qs.g1);
         finish_group(first, token + 8u, head, qs.g2);
         finish_group(first, token + 12u, head, qs.g3);
+        finish_group(first, token + 16u, head, qs.g4);
     }
 }
