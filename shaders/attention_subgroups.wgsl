@@ -7,9 +7,9 @@
 // Why subgroups: in attention_registers every lane of a subgroup walks the same keys of
 // the same head and loads each key and value itself, and on lavapipe each storage load
 // is a scalar loop over the lanes. Here the 8 lanes of a subgroup serve 8 neighbouring
-// blocks of LANE_QUERIES = 20 queries of one (sequence, head); for every 8 keys each lane loads
-// one key and its value, and subgroupBroadcast (a register shuffle) hands them to all
-// lanes: a key is loaded once per subgroup instead of once per lane. The online softmax
+// blocks of LANE_QUERIES = 20 queries of one (sequence, head); for every 8 keys each
+// lane loads one key and its value, and subgroupBroadcast (a register shuffle) hands
+// them to all lanes: a key is loaded once per subgroup instead of once per lane. The online softmax
 // takes four keys per step (attention.wgsl's takes two), so each query's accumulator is
 // rescaled, loaded and stored once per four keys. Measured on lavapipe at ViT-B shapes:
 // four keys per step ~15% faster than two, eight slower; 20 queries per lane ~7% faster
@@ -100,7 +100,7 @@ fn attend4_group(g: QueryGroup, keys: Keys4, valid: vec4<bool>) -> QueryGroup {
                       attend4(g.d, keys, valid));
 }
 
-// Keys j0 + t … j0 + t + 3 (held by lanes t … t + 3, `t` a constant) for all 16
+// Keys j0 + t … j0 + t + 3 (held by lanes t … t + 3, `t` a constant) for all 20
 // queries. Keys past the sequence weigh exactly 0 (attend4), even where all four are:
 // key j0 < n came first in this loop iteration, so the running max is a real score by
 // then and the state passes through unchanged (c = 1, p = 0). No branch skips such a

@@ -131,7 +131,8 @@ pub fn run(args: &[String]) -> Result<(), String> {
 }
 
 /// Time per kernel entry point over one forward, longest first, and its share of the
-/// forward's wall time (the rest is the host: recording, submission, readback).
+/// forward's wall time (the rest passes outside dispatches: recording, submission and
+/// the waits between stages).
 fn print_kernel_profile(gpu: &Gpu, total: f64) {
     let (kernels, untimed) = gpu.take_kernel_profile();
     let timed: f64 = kernels.iter().map(|k| k.seconds).sum();

@@ -123,7 +123,7 @@ impl Shader {
         subgroup_lanes(file).is_none_or(|lanes| gpu.report.subgroup_lanes == Some(lanes))
     }
 
-    pub fn new(gpu: &Gpu, file: &str, entries: &[&'static str]) -> Result<Shader, GpuError> {
+    pub fn new(gpu: &Gpu, file: &'static str, entries: &[&'static str]) -> Result<Shader, GpuError> {
         let variants: Vec<Variant> =
             entries.iter().map(|e| Variant { label: e, entry: e, constants: &[] }).collect();
         Self::with_variants(gpu, file, &variants)
@@ -132,7 +132,7 @@ impl Shader {
     /// Pipelines of entry points specialised by WGSL `override` constants, each
     /// dispatched by its label: the compiler folds the constants, so a branch not
     /// taken costs neither time nor registers.
-    pub fn with_variants(gpu: &Gpu, file: &str, variants: &[Variant]) -> Result<Shader, GpuError> {
+    pub fn with_variants(gpu: &Gpu, file: &'static str, variants: &[Variant]) -> Result<Shader, GpuError> {
         if !Self::supported(gpu, file) {
             return Err(GpuError::Unsupported {
                 kernel: file.to_string(),
@@ -165,7 +165,6 @@ impl Shader {
                     (v.label, pipeline)
                 })
                 .collect();
-            let file = SOURCES.iter().find(|(name, _)| *name == file).map_or("unlisted", |(name, _)| *name);
             Shader { file, pipelines }
         })
     }

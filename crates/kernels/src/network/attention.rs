@@ -44,9 +44,8 @@ pub enum AttentionVariant {
     /// workgroup memory 32 at a time.
     Tiled,
     /// 20 queries per lane (Registers' groups of four), with the 8 lanes of a subgroup on
-    /// one head: each
-    /// lane loads one of every 8 keys and values and broadcasts it to the others (CPU
-    /// rasterisers with 8-lane subgroups).
+    /// one head: each lane loads one of every 8 keys and values and broadcasts it to the
+    /// others (CPU rasterisers with 8-lane subgroups).
     Subgroups,
 }
 
@@ -260,8 +259,7 @@ mod tests {
     /// 32-key tile or the 8 keys a subgroup loads at once; odd, so the last key pair has
     /// one key; the last 8 keys hold one real key, so a whole quad of four is past the
     /// end; 7 query blocks of 16 and 5 of 20, so subgroup lanes have none), 3 sequences,
-    /// 2 heads of
-    /// 32 (the test-sized model) and of 64 (base).
+    /// 2 heads of 32 (the test-sized model) and of 64 (base).
     #[test]
     fn frame_attention_matches_the_reference_on_awkward_sizes() {
         let gpu = test_scenes::gpu();
