@@ -8,39 +8,12 @@ use s2smvs::network::{stage_totals, NetworkGpu};
 use s2smvs::Gpu;
 use s2smvs_geometry::{rebase_to_first_view, Camera, DepthRange};
 use s2smvs_kernels::network::elementwise::Elementwise;
-use s2smvs_network::{init_weights, Config, Model};
+use s2smvs_network::{init_weights, stage_multiply_adds, Config, Model};
 use s2smvs_scene::{render, SceneSpec};
 
-/// Multiply-adds ×2 per stage of one forward (matmuls, convolutions, attention).
+/// FLOP (2 per multiply-add) per stage of one forward, by the architecture's count.
 fn flops(c: &Config, views: usize, h: usize, w: usize) -> Vec<(&'static str, f64)> {
-    let (d, n) = (c.dim as f64, ((h / c.patch) * (w / c.patch)) as f64);
-    let v = views as f64;
-    let mlp = c.mlp_ratio as f64;
-    // Per token per block: qkv 3d², proj d², MLP 2·mlp·d²; attention 2·N·d per token.
-    let block =
-        |tokens: f64, sequence: f64| tokens * 2.0 * (4.0 + 2.0 * mlp) * d * d + tokens * 4.0 * sequence * d;
-    let encoder = c.encoder_depth as f64 * v * block(n + 1.0, n + 1.0)
-        + v * n * 2.0 * d * 3.0 * (c.patch * c.patch) as f64;
-    let trunk = c.steps as f64 * (block(v * n, n) + block(v * n, v * n));
-    // Each merge MLP: 2d→d then d→d, plus its 14/14 (ray, 6 channels) or 2/2 (cost, T
-    // channels) patch embedding.
-    let merge = v * n * 2.0 * (2.0 * d * d + d * d);
-    let ray = merge + v * n * 2.0 * d * 6.0 * (c.patch * c.patch) as f64;
-    let cost = merge + v * 4.0 * n * 2.0 * d * c.hypotheses as f64 * 4.0;
-    let (h4, w4) = ((h / 4) as f64, (w / 4) as f64);
-    // Stem 7x7 3→64 at H/2, four 3x3 64→64 at H/4.
-    let matcher =
-        v * (2.0 * 49.0 * 3.0 * 64.0 * (h / 2 * w / 2) as f64 + 4.0 * 2.0 * 9.0 * 64.0 * 64.0 * h4 * w4);
-    let f = c.head_features as f64;
-    let head = v * 2.0 * 9.0 * f * f * h4 * w4 * 8.0; // dominated by the finest refinenet's 3x3 convs
-    vec![
-        ("encoder", encoder),
-        ("matcher", matcher),
-        ("ray tokens", ray),
-        ("cost tokens", cost),
-        ("trunk", trunk),
-        ("head", head),
-    ]
+    stage_multiply_adds(c, views, h, w).into_iter().map(|(stage, n)| (stage, 2.0 * n as f64)).collect()
 }
 
 /// One forward's figures.

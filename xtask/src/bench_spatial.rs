@@ -9,7 +9,7 @@
 
 use crate::flag;
 use s2smvs_kernels::network::convolution::{
-    conv_output_size, ConvVariant, Convolution, Fusion, ImageShape, OutputLayout,
+    conv_output_size, ConvVariant, ConvWeights, Convolution, Fusion, ImageShape, OutputLayout,
 };
 use s2smvs_kernels::network::pooling::Pooling;
 use s2smvs_kernels::KernelVariants;
@@ -161,10 +161,12 @@ impl std::fmt::Display for Measurement {
 
 /// Deterministic values in [−scale, scale): the timings do not depend on them, but
 /// denormals or all-zero buffers could flatter a CPU adapter.
+fn values(count: u64, scale: f32) -> Vec<f32> {
+    (0..count).map(|i| ((i.wrapping_mul(2654435761) % 2001) as f32 / 1000.0 - 1.0) * scale).collect()
+}
+
 fn filled(gpu: &Gpu, name: &str, count: u64, scale: f32) -> Result<Tensor, GpuError> {
-    let data: Vec<f32> =
-        (0..count).map(|i| ((i.wrapping_mul(2654435761) % 2001) as f32 / 1000.0 - 1.0) * scale).collect();
-    gpu.upload(name, &data)
+    gpu.upload(name, &values(count, scale))
 }
 
 /// Best of `REPEATS` timed runs of `record`, after one warm-up run.
@@ -200,13 +202,17 @@ pub fn time_conv(gpu: &Gpu, variant: ConvVariant, case: &ConvCase) -> Result<Mea
     let view_out = (oh * ow * case.out_channels) as u64;
     let chunk = views_per_chunk(gpu, case.input.batch, &[view_in * 4, view_out * 4]);
     let input = filled(gpu, "input", chunk as u64 * view_in, 1.0)?;
-    let weight = filled(gpu, "weight", (case.out_channels * taps) as u64, 1.0 / (taps as f32).sqrt())?;
+    let weight = values((case.out_channels * taps) as u64, 1.0 / (taps as f32).sqrt());
     let bias = filled(gpu, "bias", case.out_channels as u64, 1.0)?;
     let output = gpu.zeros("output", chunk as u64 * view_out * 4)?;
     let mut schedule = Schedule::new(gpu, true);
     let packed = schedule.stage("pack", |pass| {
-        conv.pack_conv2d(gpu, pass, &weight, case.out_channels, case.in_channels, case.kernel)
+        conv.conv2d_weights(gpu, pass, "weight", &weight, case.out_channels, case.in_channels, case.kernel)
     })?;
+    let kernel = match packed.weights {
+        ConvWeights::Texels(_) => format!("{variant:?}, implicit GEMM"),
+        ConvWeights::Packed(_) => format!("{variant:?}"),
+    };
     let fusion =
         Fusion { bias: Some(&bias), relu_input: case.relu_input, layout: case.layout, ..Fusion::default() };
     let seconds = best_time(gpu, |pass| {
@@ -215,7 +221,7 @@ pub fn time_conv(gpu: &Gpu, variant: ConvVariant, case: &ConvCase) -> Result<Mea
             conv.conv2d(gpu, pass, &packed, &input, shape, case.stride, case.padding, &fusion, &output);
         }
     })?;
-    Ok(Measurement { name: format!("{} [{variant:?}]", case.name), seconds, flops: case.flops() })
+    Ok(Measurement { name: format!("{} [{kernel}]", case.name), seconds, flops: case.flops() })
 }
 
 /// Times the stem's 3x3 / 2 max pool over `[views, 64, 238, 322]`.

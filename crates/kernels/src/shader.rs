@@ -18,6 +18,7 @@ pub const SOURCES: &[(&str, &str)] = &[
     ("elementwise.wgsl", include_str!("../../../shaders/elementwise.wgsl")),
     ("convolution.wgsl", include_str!("../../../shaders/convolution.wgsl")),
     ("convolution_subgroups.wgsl", include_str!("../../../shaders/convolution_subgroups.wgsl")),
+    ("convolution_gemm_subgroups.wgsl", include_str!("../../../shaders/convolution_gemm_subgroups.wgsl")),
     ("pooling.wgsl", include_str!("../../../shaders/pooling.wgsl")),
     ("resample.wgsl", include_str!("../../../shaders/resample.wgsl")),
     ("layout.wgsl", include_str!("../../../shaders/layout.wgsl")),
@@ -32,12 +33,17 @@ const DEPENDENCIES: &[(&str, &[&str])] = &[
     ("matmul_subgroups.wgsl", &["elementwise.wgsl", "matmul.wgsl"]),
     ("attention_subgroups.wgsl", &["attention.wgsl"]),
     ("convolution_subgroups.wgsl", &["convolution.wgsl"]),
+    ("convolution_gemm_subgroups.wgsl", &["elementwise.wgsl", "matmul.wgsl", "matmul_subgroups.wgsl"]),
 ];
 
 /// Families that use subgroup builtins: they validate only on devices with the subgroup
 /// feature, and their kernels assume `SUBGROUP_LANES` lanes per subgroup.
-pub const SUBGROUP_SOURCES: &[(&str, u32)] =
-    &[("matmul_subgroups.wgsl", 8), ("attention_subgroups.wgsl", 8), ("convolution_subgroups.wgsl", 8)];
+pub const SUBGROUP_SOURCES: &[(&str, u32)] = &[
+    ("matmul_subgroups.wgsl", 8),
+    ("attention_subgroups.wgsl", 8),
+    ("convolution_subgroups.wgsl", 8),
+    ("convolution_gemm_subgroups.wgsl", 8),
+];
 
 /// The subgroup size `file` assumes, if it uses subgroups.
 fn subgroup_lanes(file: &str) -> Option<u32> {

@@ -1,7 +1,8 @@
 //! The S2S-MVS network's weights (MODEL.md §5-§6): the config, the safetensors loader
 //! that validates a file against the exact tensor list the config implies, the model
 //! structs that hold the weights (their forward lives in `s2smvs-reference`'s
-//! `network` module and in the GPU runtime), and deterministic random weights for tests.
+//! `network` module and in the GPU runtime), deterministic random weights for tests, and
+//! the forward's multiply-adds per stage (what the benchmarks' GFLOP/s divide).
 
 mod config;
 mod header;
@@ -10,6 +11,7 @@ mod json;
 mod model;
 mod names;
 mod weights;
+mod work;
 
 pub use config::{Config, ConfigError, CONFIG_KEYS, MAX_DEPTH, MAX_JSON_BYTES, MAX_WIDTH, PATCH};
 pub use header::{MAX_HEADER_BYTES, MAX_RANK};
@@ -20,6 +22,7 @@ pub use model::{
 };
 pub use names::{canonical_name, expected_tensors, is_ignored, DA2_ENCODER_PREFIX, ENCODER_PREFIX};
 pub use weights::{bf16_to_f32, f16_to_f32, save_safetensors, Weights, WeightsError, WeightsErrorKind};
+pub use work::stage_multiply_adds;
 
 /// `format` value of a weights file's metadata.
 pub const FORMAT: &str = "s2s-mvs";

@@ -218,10 +218,8 @@ impl Conv {
         c: &host::Conv2d,
     ) -> Result<Conv, GpuError> {
         let [cout, cin, kh, _]: [usize; 4] = c.weight.dims();
-        // The raw weights are dropped once the packing is recorded: the pass keeps their
-        // buffer alive until it has run, and only the packed copy stays resident.
-        let source = upload(gpu, name, &c.weight)?;
-        let weights = k.conv.pack_conv2d(gpu, pass, &source, cout as u32, cin as u32, kh as u32)?;
+        let weights =
+            k.conv.conv2d_weights(gpu, pass, name, &c.weight.data, cout as u32, cin as u32, kh as u32)?;
         let bias = c.bias.as_ref().map(|b| upload(gpu, &format!("{name}.bias"), b)).transpose()?;
         Ok(Conv { weights, bias, stride: c.stride as u32, padding: c.padding as u32 })
     }

@@ -2,13 +2,13 @@
 //! zero padding and fused bias / input ReLU / residual / output ReLU / token-major
 //! output, and the kernel = stride transposed convolutions of the DPT head.
 //!
-//! Weights are packed once at load ([`Convolution::pack_conv2d`],
+//! Weights are packed once at load ([`Convolution::conv2d_weights`],
 //! [`Convolution::pack_conv_transpose2d`] from PyTorch layouts) into the GEMM layout
-//! every variant reads. The variant follows the adapter ([`ConvVariant::for_gpu`]).
+//! the variant reads. The variant follows the adapter ([`ConvVariant::for_gpu`]).
 
 use crate::{KernelVariants, Shader};
 use bytemuck::{Pod, Zeroable};
-use s2smvs_runtime::{Gpu, GpuError, Tensor};
+use s2smvs_runtime::{Gpu, GpuError, Tensor, Texels};
 
 const WORKGROUP: u64 = crate::shader::WORKGROUP;
 // Mirrors of the WGSL constants that shape the dispatch.
@@ -16,6 +16,13 @@ const BLOCK_VECS: u64 = 4;
 const SUBGROUP_VECS: u64 = 16;
 const BLOCK_PIXELS: u64 = 8;
 const TILE: u64 = 64;
+/// conv2d_gemm_subgroups' block: matmul_subgroups' 64 pixels x 64 channels per subgroup
+/// of SUBGROUP_LANES.
+const GEMM_BLOCK: u64 = 64;
+const SUBGROUP_LANES: u64 = 8;
+/// The implicit GEMM on matmul_subgroups' blocks (Subgroups variant, Cin a multiple of 4).
+const GEMM_FILE: &str = "convolution_gemm_subgroups.wgsl";
+const GEMM_ENTRY: &str = "conv2d_gemm_subgroups";
 /// vec4 after the packed weights: the widest channel block (conv2d_subgroups') reads
 /// up to this far past the last row.
 const SLACK_VECS: u64 = SUBGROUP_VECS;
@@ -74,6 +81,9 @@ pub enum ConvVariant {
     WorkgroupTiled,
     /// RegisterBlocked with 64-channel blocks whose weights the lanes of an 8-lane
     /// subgroup load two vec4 each of and broadcast: CPU rasterisers with subgroups.
+    /// Where Cin is a multiple of 4 (and the weights fit a texture) the convolution runs
+    /// instead as an implicit GEMM on the subgroup matmul's blocks with texel weights
+    /// (convolution_gemm_subgroups.wgsl).
     Subgroups,
 }
 
@@ -159,10 +169,18 @@ pub struct Fusion<'a> {
     pub layout: OutputLayout,
 }
 
-/// One convolution's weights in the kernels' packed layout (see convolution.wgsl):
-/// `slices` matrices of `kernel²·Cin` rows of `ceil(Cout/4)` vec4.
+/// Where a convolution's packed weights live.
+pub enum ConvWeights {
+    /// convolution.wgsl's layout: `slices` matrices of `kernel²·Cin` rows of
+    /// `ceil(Cout/4)` vec4.
+    Packed(Tensor),
+    /// convolution_gemm_subgroups.wgsl's: Cout rows of `kernel²·Cin/4` texels.
+    Texels(Texels),
+}
+
+/// One convolution's weights in the layout its kernel reads.
 pub struct PackedWeights {
-    pub tensor: Tensor,
+    pub weights: ConvWeights,
     pub out_channels: u32,
     pub in_channels: u32,
     /// k of a k x k kernel (1 for a transposed convolution, whose k x k taps are slices).
@@ -180,6 +198,8 @@ impl PackedWeights {
 /// The convolution kernels, compiled once per device.
 pub struct Convolution {
     shader: Shader,
+    /// Subgroups only: the implicit GEMM for weights packed as texels.
+    gemm: Option<Shader>,
     variant: ConvVariant,
     /// Bound where an optional input (bias, residual) is absent; never read.
     unbound: Tensor,
@@ -194,8 +214,13 @@ impl Convolution {
     /// A given variant whatever the adapter's profile (tests run each on lavapipe);
     /// Subgroups is refused (`GpuError::Unsupported`) where [`ConvVariant::runs_on`] says no.
     pub fn with_variant(gpu: &Gpu, variant: ConvVariant) -> Result<Self, GpuError> {
+        let gemm = match variant {
+            ConvVariant::Subgroups => Some(Shader::new(gpu, GEMM_FILE, &[GEMM_ENTRY])?),
+            _ => None,
+        };
         Ok(Convolution {
             shader: Shader::new(gpu, variant.file(), &["pack_weights", variant.entry()])?,
+            gemm,
             variant,
             unbound: gpu.zeros("convolution: unbound", 4)?,
         })
@@ -227,7 +252,7 @@ impl Convolution {
         let bindings = [(6, params.as_entire_binding()), (7, source.binding()), (8, tensor.binding())];
         self.shader.dispatch(gpu, pass, "pack_weights", &bindings, vecs);
         Ok(PackedWeights {
-            tensor,
+            weights: ConvWeights::Packed(tensor),
             out_channels: p.out_channels,
             in_channels: p.in_channels,
             kernel,
@@ -235,7 +260,49 @@ impl Convolution {
         })
     }
 
-    /// Packs Conv2d weights `[Cout, Cin, k, k]` (PyTorch layout).
+    /// Conv2d weights `[Cout, Cin, k, k]` (PyTorch layout, `data` on the host) in the
+    /// layout this variant's kernel reads: texels for the implicit GEMM where the
+    /// variant has it, Cin is a multiple of 4 and the texture fits the device; packed on
+    /// the GPU ([`Convolution::pack_conv2d`]) otherwise.
+    #[allow(clippy::too_many_arguments)]
+    pub fn conv2d_weights(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        name: &str,
+        data: &[f32],
+        out_channels: u32,
+        in_channels: u32,
+        kernel: u32,
+    ) -> Result<PackedWeights, GpuError> {
+        let taps = (kernel * kernel) as usize;
+        let (cout, cin) = (out_channels as usize, in_channels as usize);
+        assert_eq!(data.len(), cout * cin * taps, "{name}: weight [{cout}, {cin}, {kernel}, {kernel}]");
+        let texel_row = kernel * kernel * in_channels / 4;
+        if self.gemm.is_some() && in_channels.is_multiple_of(4) && gpu.texels_fit(texel_row, out_channels) {
+            // [Cout, Cin, k, k] → [Cout, k, k, Cin]: K ordered (tap, channel).
+            let mut gemm = Vec::with_capacity(data.len());
+            for co in 0..cout {
+                for tap in 0..taps {
+                    gemm.extend((0..cin).map(|ci| data[(co * cin + ci) * taps + tap]));
+                }
+            }
+            return Ok(PackedWeights {
+                weights: ConvWeights::Texels(gpu.upload_texels(name, &gemm, texel_row, out_channels)?),
+                out_channels,
+                in_channels,
+                kernel,
+                slices: 1,
+            });
+        }
+        // The raw weights are dropped once the packing is recorded: the pass keeps their
+        // buffer alive until it has run, and only the packed copy stays resident.
+        let source = gpu.upload(name, data)?;
+        self.pack_conv2d(gpu, pass, &source, out_channels, in_channels, kernel)
+    }
+
+    /// Packs Conv2d weights `[Cout, Cin, k, k]` (PyTorch layout, on the GPU) in
+    /// convolution.wgsl's layout.
     pub fn pack_conv2d(
         &self,
         gpu: &Gpu,
@@ -399,16 +466,30 @@ impl Convolution {
             | flag(fusion.residual.is_some(), HAS_RESIDUAL)
             | flag(fusion.layout == OutputLayout::TokenMajor, TOKEN_MAJOR);
         let params = gpu.uniform("conv2d", &p);
+        let (shader, entry, threads, weight) = match &weights.weights {
+            ConvWeights::Packed(t) => (
+                &self.shader,
+                self.variant.entry(),
+                self.variant.workgroups(&p) * WORKGROUP,
+                (2, t.binding()),
+            ),
+            ConvWeights::Texels(t) => {
+                assert_eq!(p.slices, 1, "texel weights are a convolution's, not a transposed one's");
+                let gemm = self.gemm.as_ref().expect("texel weights come from a variant with the GEMM");
+                let pixels = p.batch as u64 * p.out_height as u64 * p.out_width as u64;
+                let blocks = pixels.div_ceil(GEMM_BLOCK) * (p.out_channels as u64).div_ceil(GEMM_BLOCK);
+                (gemm, GEMM_ENTRY, blocks * SUBGROUP_LANES, (6, t.binding()))
+            }
+        };
         let bindings = [
             (0, params.as_entire_binding()),
             (1, input.binding()),
-            (2, weights.tensor.binding()),
+            weight,
             (3, fusion.bias.unwrap_or(&self.unbound).binding()),
             (4, fusion.residual.unwrap_or(&self.unbound).binding()),
             (5, output.binding()),
         ];
-        let entry = self.variant.entry();
-        self.shader.dispatch(gpu, pass, entry, &bindings, self.variant.workgroups(&p) * WORKGROUP);
+        shader.dispatch(gpu, pass, entry, &bindings, threads);
     }
 }
 
@@ -547,6 +628,62 @@ mod tests {
                 layout: OutputLayout::TokenMajor,
                 ..PLAIN
             },
+            // Cin a multiple of 4: the implicit GEMM where the variant has it. 297 pixels
+            // (5 blocks of 64, planes of 99 that straddle blocks), 70 channels (two column
+            // blocks, the second 6 wide, a lane's 8 split across the end).
+            Case {
+                batch: 3,
+                cin: 12,
+                cout: 70,
+                height: 11,
+                width: 9,
+                kernel: 3,
+                padding: 1,
+                bias: true,
+                relu_input: true,
+                residual: true,
+                ..PLAIN
+            },
+            // ResNet layer1's conv2 (relu(conv + identity)) and the DPT resize conv's 3x3/2.
+            Case {
+                batch: 2,
+                cin: 8,
+                cout: 8,
+                height: 13,
+                width: 15,
+                kernel: 3,
+                padding: 1,
+                residual: true,
+                relu_output: true,
+                ..PLAIN
+            },
+            Case {
+                batch: 2,
+                cin: 16,
+                cout: 13,
+                height: 10,
+                width: 7,
+                kernel: 3,
+                stride: 2,
+                padding: 1,
+                bias: true,
+                ..PLAIN
+            },
+            // The head's proj (1x1, 80 outputs) and the cost embed (2/2, token-major).
+            Case { batch: 3, cin: 20, cout: 80, height: 7, width: 13, bias: true, ..PLAIN },
+            Case {
+                batch: 3,
+                cin: 16,
+                cout: 67,
+                height: 10,
+                width: 14,
+                kernel: 2,
+                stride: 2,
+                bias: true,
+                residual: true,
+                layout: OutputLayout::TokenMajor,
+                ..PLAIN
+            },
         ]
     }
 
@@ -599,7 +736,6 @@ mod tests {
                 let want = expected(case, &x, &w, b.as_ref(), r.as_ref());
 
                 let input = gpu.upload("x", &x.data).unwrap();
-                let weight = gpu.upload("w", &w.data).unwrap();
                 let bias = b.as_ref().map(|b| gpu.upload("bias", &b.data).unwrap());
                 let residual = r.as_ref().map(|r| gpu.upload("residual", &r.data).unwrap());
                 let output = gpu.zeros("y", want.numel() as u64 * 4).unwrap();
@@ -617,15 +753,18 @@ mod tests {
                 };
                 run(gpu, |pass| {
                     let packed = kernel
-                        .pack_conv2d(
+                        .conv2d_weights(
                             gpu,
                             pass,
-                            &weight,
+                            "w",
+                            &w.data,
                             case.cout as u32,
                             case.cin as u32,
                             case.kernel as u32,
                         )
                         .unwrap();
+                    let gemm = variant == ConvVariant::Subgroups && case.cin % 4 == 0;
+                    assert_eq!(matches!(packed.weights, ConvWeights::Texels(_)), gemm, "case {i}");
                     kernel.conv2d(
                         gpu,
                         pass,

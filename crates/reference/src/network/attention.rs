@@ -1,7 +1,7 @@
 //! Multi-head attention with per-head q/k LayerNorm and VGGT's 2D RoPE, and the
 //! pre-norm LayerScale block (MODEL.md §5.1, §5.4).
 
-use super::ops::{add, dot, gelu, layer_norm, linear, par_chunks, softmax};
+use super::ops::{add, count_multiply_adds, dot, gelu, layer_norm, linear, par_chunks, softmax};
 use s2smvs_network::{Attention, Block, LayerNorm, LayerScale, Linear, Mlp, Tensor, ROPE_BASE, ROPE_OFFSET};
 
 /// The patch grid a frame block's tokens come from: token `n` is at row `n / width`,
@@ -42,6 +42,8 @@ pub fn scaled_dot_product_attention(q: &Tensor, k: &Tensor, v: &Tensor, heads: u
     assert!(k.shape == q.shape && v.shape == q.shape, "sdpa: q/k/v shapes differ");
     let hd = c / heads;
     let scale = (hd as f64).powf(-0.5);
+    // q·k and p·v for every query against the n keys of its group.
+    count_multiply_adds(2 * g * n * n * c);
     let mut out = vec![0.0f32; g * n * c];
     par_chunks(&mut out, c, 2 * n * c, |row, o| {
         let group = row / n;

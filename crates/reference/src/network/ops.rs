@@ -2,6 +2,22 @@
 //! accumulation. Image-like tensors are `[B, C, H, W]`; token-like ones `[..., C]`.
 
 use s2smvs_network::Tensor;
+use std::cell::Cell;
+
+thread_local! {
+    static MULTIPLY_ADDS: Cell<u64> = const { Cell::new(0) };
+}
+
+/// Multiply-adds that the products here (linear, conv2d, conv_transpose2d, attention)
+/// have done on this thread so far, counted from their dense shapes: what
+/// `s2smvs_network::stage_multiply_adds`, the benchmarks' count, is tested against.
+pub fn multiply_adds() -> u64 {
+    MULTIPLY_ADDS.with(Cell::get)
+}
+
+pub(crate) fn count_multiply_adds(n: usize) {
+    MULTIPLY_ADDS.with(|c| c.set(c.get() + n as u64));
+}
 
 /// Runs `f(i, chunk_i)` over consecutive `chunk`-sized pieces of `out`, split across
 /// threads when the work is large. Each piece is computed by the same sequential code
@@ -54,6 +70,7 @@ pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Tensor {
     let [out_f, in_f] = weight.dims();
     assert_eq!(x.last_dim(), in_f, "linear: input {:?} vs weight {:?}", x.shape, weight.shape);
     let rows = x.numel() / in_f;
+    count_multiply_adds(rows * out_f * in_f);
     let mut out = vec![0.0f32; rows * out_f];
     par_chunks(&mut out, out_f, out_f * in_f, |r, row| {
         let xr = &x.data[r * in_f..(r + 1) * in_f];
@@ -220,6 +237,7 @@ pub fn conv2d(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, stride: usize,
     let ho = (h + 2 * padding - kh) / stride + 1;
     let wo = (w + 2 * padding - kw) / stride + 1;
     let taps = cin * kh * kw;
+    count_multiply_adds(b * ho * wo * cout * taps);
     let mut out = vec![0.0f32; b * cout * ho * wo];
     for bi in 0..b {
         let img = &x.data[bi * cin * h * w..(bi + 1) * cin * h * w];
@@ -293,6 +311,7 @@ pub fn conv_transpose2d(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, stri
     assert_eq!(cin, wcin, "conv_transpose2d: input {:?} vs weight {:?}", x.shape, weight.shape);
     assert!(kh == stride && kw == stride, "conv_transpose2d: only kernel = stride is implemented");
     let (ho, wo) = (h * stride, w * stride);
+    count_multiply_adds(b * ho * wo * cout * cin);
     let mut out = vec![0.0f32; b * cout * ho * wo];
     let mut column = vec![0.0f32; cin];
     for bi in 0..b {

@@ -1,7 +1,7 @@
 use super::*;
 use glam::DVec3;
 use s2smvs_geometry::{rebase_to_first_view, Intrinsics};
-use s2smvs_network::{init_weights, Config};
+use s2smvs_network::{init_weights, stage_multiply_adds, Config};
 
 const W: u32 = 84;
 const H: u32 = 56;
@@ -108,6 +108,44 @@ fn tiny_forward_runs_with_finite_outputs_in_range_and_within_the_time_budget() {
     }
     // Deterministic.
     assert_eq!(forward(&model, &images, &cameras, &range).unwrap(), out);
+}
+
+/// The multiply-adds the benchmarks divide by (`stage_multiply_adds`) are those the
+/// reference computes, stage by stage and over the whole forward.
+#[test]
+fn the_architecture_count_of_multiply_adds_is_what_the_reference_computes() {
+    let model = tiny_model(5);
+    let (images, cameras, range) = scene();
+    let (h, w) = (H as usize, W as usize);
+    let (_, inter) = forward_with_intermediates(&model, &images, &cameras, &range).unwrap();
+    let normalised = normalise_images(&Tensor::new([3, 3, h, w], images.clone()));
+    let rays = Tensor::new([3, 6, h, w], ray_map(&cameras, inter.scene_scale));
+    let grid = PatchGrid { height: h / 14, width: w / 14 };
+    let counted = |f: &dyn Fn()| {
+        let before = multiply_adds();
+        f();
+        multiply_adds() - before
+    };
+    let m = &model;
+    let stages = [
+        ("encoder", counted(&|| drop(encoder(&m.encoder, &normalised)))),
+        ("matcher", counted(&|| drop(matcher(&m.matcher, &normalised)))),
+        (
+            "ray tokens",
+            counted(&|| drop(merge(&m.ray_merge, &inter.encoder_tokens, &embed(&rays, &m.ray_embed)))),
+        ),
+        (
+            "cost tokens",
+            counted(&|| {
+                drop(merge(&m.cost_merge, &inter.ray_tokens, &embed(&inter.cost_volumes, &m.cost_embed)))
+            }),
+        ),
+        ("trunk", counted(&|| drop(trunk(&m.trunk, &inter.cost_tokens, grid)))),
+        ("head", counted(&|| drop(dpt_head(&m.head, &inter.trunk_steps, grid, h, w)))),
+    ];
+    assert_eq!(stage_multiply_adds(&m.config, 3, h, w), stages);
+    let whole = counted(&|| drop(forward(m, &images, &cameras, &range).unwrap()));
+    assert_eq!(whole, stages.iter().map(|(_, n)| n).sum::<u64>());
 }
 
 #[test]
