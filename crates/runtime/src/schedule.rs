@@ -22,7 +22,10 @@ pub struct StageTiming {
 /// Records a pipeline stage by stage: each stage's dispatches go into one command
 /// buffer, submitted inside error scopes that name the stage. With `timed` the host
 /// waits after each stage so its wall time can be attributed (benchmarks, reports);
-/// otherwise the stages run back to back.
+/// otherwise the stages run back to back. While it is the only one open, dropped
+/// scratch tensors ([`Gpu::scratch`]) of its thread keep their buffers for the next ones
+/// of the same size (a model's repeated blocks), until a request of another size or the
+/// schedule's drop frees them.
 pub struct Schedule<'g> {
     gpu: &'g Gpu,
     timed: bool,
@@ -31,6 +34,7 @@ pub struct Schedule<'g> {
 
 impl<'g> Schedule<'g> {
     pub fn new(gpu: &'g Gpu, timed: bool) -> Self {
+        gpu.memory.open_schedule();
         Schedule { gpu, timed, stages: Vec::new() }
     }
 
@@ -82,9 +86,61 @@ impl<'g> Schedule<'g> {
     }
 }
 
+impl Drop for Schedule<'_> {
+    fn drop(&mut self) {
+        self.gpu.memory.close_schedule();
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Scratch buffers serve the next request of their size on the thread of the one
+    /// open schedule, count as held until then, and are freed by a request of another
+    /// size, by a second schedule and by the schedule's drop; outside a schedule a
+    /// dropped scratch tensor is freed at once.
+    #[test]
+    fn scratch_buffers_are_reused_by_size_only_within_the_one_open_schedule() {
+        let gpu = Gpu::new().expect("a GPU adapter (install mesa-vulkan-drivers for lavapipe)");
+        let base = gpu.memory().current;
+        let held = || gpu.memory().current - base;
+        drop(gpu.scratch("outside", 400).unwrap());
+        assert_eq!(held(), 0);
+        {
+            let _schedule = Schedule::new(&gpu, false);
+            let a = gpu.scratch("a", 400).unwrap();
+            let first = a.buffer.clone();
+            drop(a);
+            assert_eq!(held(), 400, "kept");
+            let b = gpu.scratch("b", 400).unwrap();
+            assert!(b.buffer == first, "the same size reuses the kept buffer");
+            assert_eq!(held(), 400);
+            drop(b);
+            let c = gpu.scratch("c", 800).unwrap();
+            assert_eq!(held(), 800, "another size frees what is kept first");
+            drop(c);
+            assert_eq!(held(), 800);
+            // Another thread's tensors are neither kept nor served.
+            std::thread::scope(|s| {
+                s.spawn(|| {
+                    let d = gpu.scratch("d", 800).unwrap();
+                    assert!(gpu.memory().current - base == 800, "a fresh buffer after freeing the kept one");
+                    drop(d);
+                });
+            });
+            assert_eq!(held(), 0);
+            drop(gpu.scratch("e", 400).unwrap());
+            assert_eq!(held(), 400);
+            {
+                let _second = Schedule::new(&gpu, false);
+                assert_eq!(held(), 0, "a second schedule frees what is kept");
+                drop(gpu.scratch("f", 400).unwrap());
+                assert_eq!(held(), 0, "and nothing is kept while two are open");
+            }
+        }
+        assert_eq!(held(), 0);
+    }
 
     #[test]
     fn grids_fold_only_past_the_limit_and_always_cover_the_work() {

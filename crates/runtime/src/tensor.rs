@@ -1,14 +1,36 @@
 use crate::{Gpu, GpuError};
+use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
+use std::thread::ThreadId;
 use wgpu::util::DeviceExt;
 
 /// Bytes of live tensors and the most there ever were at once (since the last reset):
 /// the engine's own account of the GPU memory it holds.
+/// The engine's account of the GPU memory it holds, and the buffers of dropped scratch
+/// tensors kept for reuse.
 #[derive(Debug, Default)]
 pub(crate) struct MemoryTracker {
     current: AtomicU64,
     peak: AtomicU64,
+    scratch: Mutex<Scratch>,
+}
+
+/// Dropped scratch buffers are kept, by size, only while exactly one [`crate::Schedule`]
+/// is open and only on its thread: reuse is then ordered by that thread's recording,
+/// whereas a buffer handed to another thread could be written by its submission before
+/// the dropping stage's own commands have run. Kept buffers count as held memory.
+#[derive(Debug, Default)]
+struct Scratch {
+    open: usize,
+    owner: Option<ThreadId>,
+    free: HashMap<u64, Vec<wgpu::Buffer>>,
+}
+
+impl Scratch {
+    fn keeping(&self) -> bool {
+        self.open == 1 && self.owner == Some(std::thread::current().id())
+    }
 }
 
 impl MemoryTracker {
@@ -19,6 +41,66 @@ impl MemoryTracker {
 
     fn release(&self, bytes: u64) {
         self.current.fetch_sub(bytes, Ordering::Relaxed);
+    }
+
+    fn scratch(&self) -> std::sync::MutexGuard<'_, Scratch> {
+        self.scratch.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// A kept buffer of `bytes` (its bytes stay counted); or none, and then every kept
+    /// buffer is freed first, so that keeping never raises the peak above what freeing
+    /// at once would give.
+    fn reuse(&self, bytes: u64) -> Option<wgpu::Buffer> {
+        let reused = {
+            let mut scratch = self.scratch();
+            match scratch.keeping() {
+                true => scratch.free.get_mut(&bytes).and_then(Vec::pop),
+                false => None,
+            }
+        };
+        if reused.is_none() {
+            self.release_scratch();
+        }
+        reused
+    }
+
+    /// Keeps a dropped scratch buffer where reuse is safe; releases it otherwise.
+    fn recycle(&self, buffer: &wgpu::Buffer, bytes: u64) {
+        let mut scratch = self.scratch();
+        if scratch.keeping() {
+            scratch.free.entry(bytes).or_default().push(buffer.clone());
+        } else {
+            drop(scratch);
+            self.release(bytes);
+        }
+    }
+
+    /// Frees every kept buffer.
+    fn release_scratch(&self) {
+        let free = std::mem::take(&mut self.scratch().free);
+        for (bytes, buffers) in free {
+            self.release(bytes * buffers.len() as u64);
+        }
+    }
+
+    pub(crate) fn open_schedule(&self) {
+        {
+            let mut scratch = self.scratch();
+            scratch.open += 1;
+            scratch.owner = (scratch.open == 1).then(|| std::thread::current().id());
+        }
+        self.release_scratch();
+    }
+
+    pub(crate) fn close_schedule(&self) {
+        {
+            let mut scratch = self.scratch();
+            scratch.open = scratch.open.saturating_sub(1);
+            if scratch.open == 0 {
+                scratch.owner = None;
+            }
+        }
+        self.release_scratch();
     }
 }
 
@@ -34,11 +116,17 @@ pub struct Tensor {
     pub bytes: u64,
     pub name: String,
     tracker: Arc<MemoryTracker>,
+    /// A scratch tensor: its buffer may serve the next scratch tensor of its size.
+    scratch: bool,
 }
 
 impl Drop for Tensor {
     fn drop(&mut self) {
-        self.tracker.release(self.bytes);
+        if self.scratch {
+            self.tracker.recycle(&self.buffer, self.bytes);
+        } else {
+            self.tracker.release(self.bytes);
+        }
     }
 }
 
@@ -102,7 +190,7 @@ impl Gpu {
 
     fn track(&self, name: &str, buffer: wgpu::Buffer, bytes: u64) -> Tensor {
         self.memory.allocate(bytes);
-        Tensor { buffer, bytes, name: name.to_string(), tracker: self.memory.clone() }
+        Tensor { buffer, bytes, name: name.to_string(), tracker: self.memory.clone(), scratch: false }
     }
 
     /// A zero-initialised storage tensor of `bytes` (rounded up to 4; at least 4).
@@ -118,6 +206,35 @@ impl Gpu {
             })
         })?;
         Ok(self.track(name, buffer, bytes))
+    }
+
+    /// A storage tensor of `bytes` (rounded up to 4; at least 4) whose contents are
+    /// unspecified: for the output of a kernel that writes all of it. On the thread of
+    /// the one open [`crate::Schedule`] it takes the buffer of a dropped scratch tensor
+    /// of the same size where there is one; where there is none, the kept buffers are
+    /// freed before a new one is made. A fresh buffer is zeroed by wgpu on first use and
+    /// its pages are faulted in by the driver, which on lavapipe cost about as much as
+    /// the kernels between the trunk's steps and a tenth of the head's time
+    /// (`cargo xtask bench-network --kernel-profile`, time outside dispatches).
+    pub fn scratch(&self, name: &str, bytes: u64) -> Result<Tensor, GpuError> {
+        let bytes = bytes.max(4).div_ceil(4) * 4;
+        self.check_size(name, bytes)?;
+        let buffer = match self.memory.reuse(bytes) {
+            Some(buffer) => buffer,
+            None => {
+                let buffer = self.checked(name, || {
+                    self.device.create_buffer(&wgpu::BufferDescriptor {
+                        label: Some(name),
+                        size: bytes,
+                        usage: STORAGE,
+                        mapped_at_creation: false,
+                    })
+                })?;
+                self.memory.allocate(bytes);
+                buffer
+            }
+        };
+        Ok(Tensor { buffer, bytes, name: name.to_string(), tracker: self.memory.clone(), scratch: true })
     }
 
     /// A storage tensor holding `data`.

@@ -62,7 +62,8 @@ pub struct Maps {
 }
 
 impl Maps {
-    fn zeros(
+    /// Maps for a kernel to write in full (scratch: contents unspecified until then).
+    fn output(
         gpu: &Gpu,
         name: &str,
         batch: u32,
@@ -71,7 +72,7 @@ impl Maps {
         width: u32,
     ) -> Result<Maps, GpuError> {
         let count = batch as u64 * channels as u64 * height as u64 * width as u64;
-        Ok(Maps { tensor: gpu.zeros(name, 4 * count)?, batch, channels, height, width })
+        Ok(Maps { tensor: gpu.scratch(name, 4 * count)?, batch, channels, height, width })
     }
 
     pub fn shape(&self) -> ImageShape {
@@ -95,7 +96,7 @@ impl Maps {
         views: Range<u32>,
     ) -> Result<Maps, GpuError> {
         let n = views.end - views.start;
-        let part = Maps::zeros(gpu, "views of a chunk", n, self.channels, self.height, self.width)?;
+        let part = Maps::output(gpu, "views of a chunk", n, self.channels, self.height, self.width)?;
         let per_view = self.view_elements();
         k.layout.copy(gpu, pass, &self.tensor, views.start * per_view, &part.tensor, 0, n * per_view);
         Ok(part)
@@ -115,9 +116,10 @@ pub struct Tokens {
 }
 
 impl Tokens {
-    fn zeros(gpu: &Gpu, name: &str, batch: u32, tokens: u32, channels: u32) -> Result<Tokens, GpuError> {
+    /// Tokens for a kernel to write in full (scratch: contents unspecified until then).
+    fn output(gpu: &Gpu, name: &str, batch: u32, tokens: u32, channels: u32) -> Result<Tokens, GpuError> {
         let shape = TokenShape { batch, tokens, channels };
-        Ok(Tokens { tensor: gpu.zeros(name, 4 * shape.count())?, shape })
+        Ok(Tokens { tensor: gpu.scratch(name, 4 * shape.count())?, shape })
     }
 
     /// Uploads host tokens `[B, N, C]`.
@@ -244,7 +246,7 @@ impl Conv {
         residual: Option<&Maps>,
     ) -> Result<Maps, GpuError> {
         let (h, w) = self.out_size(x.height, x.width);
-        let out = Maps::zeros(gpu, "conv out", x.batch, self.weights.out_channels, h, w)?;
+        let out = Maps::output(gpu, "conv out", x.batch, self.weights.out_channels, h, w)?;
         let fusion = Fusion {
             bias: self.bias.as_ref(),
             relu_input,
@@ -269,7 +271,7 @@ impl Conv {
     /// Patch embedding: the conv with token-major output `[B, Ho·Wo, Cout]`.
     pub fn embed(&self, gpu: &Gpu, k: &Kernels, pass: &mut Pass<'_>, x: &Maps) -> Result<Tokens, GpuError> {
         let (h, w) = self.out_size(x.height, x.width);
-        let out = Tokens::zeros(gpu, "embedded tokens", x.batch, h * w, self.weights.out_channels)?;
+        let out = Tokens::output(gpu, "embedded tokens", x.batch, h * w, self.weights.out_channels)?;
         let fusion =
             Fusion { bias: self.bias.as_ref(), layout: OutputLayout::TokenMajor, ..Fusion::default() };
         k.conv.conv2d(
@@ -312,7 +314,7 @@ impl ConvTranspose {
 
     pub fn forward(&self, gpu: &Gpu, k: &Kernels, pass: &mut Pass<'_>, x: &Maps) -> Result<Maps, GpuError> {
         let s = self.stride;
-        let out = Maps::zeros(
+        let out = Maps::output(
             gpu,
             "conv_transpose out",
             x.batch,
@@ -414,7 +416,7 @@ impl Linear {
         epilogue: Epilogue<'_>,
     ) -> Result<Tokens, EngineError> {
         assert_eq!(x.shape.channels, self.in_features, "linear input width");
-        let y = Tokens::zeros(gpu, "linear out", x.shape.batch, x.shape.tokens, self.out_features)?;
+        let y = Tokens::output(gpu, "linear out", x.shape.batch, x.shape.tokens, self.out_features)?;
         self.encode(gpu, k, pass, x.rows(), RowOffsets::default(), &x.tensor, epilogue, &y.tensor)?;
         Ok(y)
     }
@@ -448,11 +450,11 @@ impl Mlp {
         assert!(a.batch == b.batch && a.tokens == b.tokens, "merge: {a:?} vs {b:?}");
         let width = a.channels + b.channels;
         let hidden = self.fc1.out_features;
-        let out = Tokens::zeros(gpu, "merge out", a.batch, a.tokens, self.fc2.out_features)?;
+        let out = Tokens::output(gpu, "merge out", a.batch, a.tokens, self.fc2.out_features)?;
         let ranges = chunks(gpu, "merge input", t.rows(), 4 * width.max(hidden) as u64)?;
         let rows = longest(&ranges);
-        let both = gpu.zeros("merge input rows", 4 * rows * width as u64)?;
-        let h = gpu.zeros("merge hidden rows", 4 * rows * hidden as u64)?;
+        let both = gpu.scratch("merge input rows", 4 * rows * width as u64)?;
+        let h = gpu.scratch("merge hidden rows", 4 * rows * hidden as u64)?;
         for r in ranges {
             let n = r.end - r.start;
             let first = r.start;
@@ -511,7 +513,7 @@ impl LayerNorm {
         x: &Tokens,
     ) -> Result<Tokens, EngineError> {
         let s = x.shape;
-        let y = Tokens::zeros(gpu, "layer norm out", s.batch, s.tokens, s.channels)?;
+        let y = Tokens::output(gpu, "layer norm out", s.batch, s.tokens, s.channels)?;
         self.encode(gpu, k, pass, x.rows(), s.channels, RowOffsets::default(), &x.tensor, &y.tensor)?;
         Ok(y)
     }
@@ -616,8 +618,8 @@ impl Block {
         let (fc1, fc2) = (&self.mlp.fc1, &self.mlp.fc2);
         let ranges = chunks(gpu, "mlp hidden", x.rows(), 4 * fc1.out_features as u64)?;
         let rows = longest(&ranges);
-        let normed = gpu.zeros("mlp normed rows", 4 * rows * c as u64)?;
-        let hidden = gpu.zeros("mlp hidden rows", 4 * rows * fc1.out_features as u64)?;
+        let normed = gpu.scratch("mlp normed rows", 4 * rows * c as u64)?;
+        let hidden = gpu.scratch("mlp hidden rows", 4 * rows * fc1.out_features as u64)?;
         let residual = Epilogue::Residual { gamma: Some(&self.ls2) };
         for r in ranges {
             let n = r.end - r.start;
@@ -643,11 +645,11 @@ impl Block {
         rope: Option<(u32, u32)>,
     ) -> Result<Tokens, EngineError> {
         let s = x.shape;
-        let out = Tokens::zeros(gpu, "block out", s.batch, s.tokens, s.channels)?;
+        let out = Tokens::output(gpu, "block out", s.batch, s.tokens, s.channels)?;
         k.layout.copy(gpu, pass, &x.tensor, 0, &out.tensor, 0, s.count() as u32);
         let h = self.norm1.forward(gpu, k, pass, &out)?;
         let [q, key, value] = self.attn.qkv_normed(gpu, k, pass, &h, rope)?;
-        let attended = Tokens::zeros(gpu, "attention out", s.batch, s.tokens, s.channels)?;
+        let attended = Tokens::output(gpu, "attention out", s.batch, s.tokens, s.channels)?;
         let rows = s.batch * s.tokens;
         let shape = AttentionShape { batches: groups, tokens: rows / groups, heads: self.attn.heads };
         k.attention
@@ -702,7 +704,7 @@ impl Encoder {
         let patches = self.patch_embed.embed(gpu, k, pass, images)?;
         let (gh, gw) = self.patch_embed.out_size(images.height, images.width);
         let c = self.dim;
-        let pos = gpu.zeros("resized pos_embed", 4 * (1 + (gh * gw) as u64) * c as u64)?;
+        let pos = gpu.scratch("resized pos_embed", 4 * (1 + (gh * gw) as u64) * c as u64)?;
         k.resample.resize_bicubic_pos_embed(
             gpu,
             pass,
@@ -714,7 +716,7 @@ impl Encoder {
             POS_EMBED_OFFSET,
             &pos,
         );
-        let out = Tokens::zeros(gpu, "encoder tokens (with cls)", images.batch, 1 + gh * gw, c)?;
+        let out = Tokens::output(gpu, "encoder tokens (with cls)", images.batch, 1 + gh * gw, c)?;
         k.layout.prepend_cls(
             gpu,
             pass,
@@ -738,7 +740,7 @@ impl Encoder {
     ) -> Result<Tokens, EngineError> {
         let x = self.norm.forward(gpu, k, pass, x)?;
         let s = x.shape;
-        let out = Tokens::zeros(gpu, "encoder tokens", s.batch, s.tokens - 1, s.channels)?;
+        let out = Tokens::output(gpu, "encoder tokens", s.batch, s.tokens - 1, s.channels)?;
         k.layout.drop_cls(gpu, pass, &x.tensor, out.shape, &out.tensor);
         Ok(out)
     }
@@ -859,7 +861,7 @@ impl Matcher {
     ) -> Result<Maps, GpuError> {
         let stem = self.conv1.forward(gpu, k, pass, images, false, true, None)?;
         let (h, w) = self.out_size(images.height, images.width);
-        let mut x = Maps::zeros(gpu, "matcher pooled", stem.batch, stem.channels, h, w)?;
+        let mut x = Maps::output(gpu, "matcher pooled", stem.batch, stem.channels, h, w)?;
         k.pool.max_pool2d(gpu, pass, &stem.tensor, stem.shape(), stem.channels, 3, 2, 1, &x.tensor);
         for b in &self.layer1 {
             let y = b.conv1.forward(gpu, k, pass, &x, false, true, None)?;
@@ -935,7 +937,7 @@ impl FusionBlock {
             Some(s) => {
                 let unit1 = self.unit1.as_ref().expect("a fusion block with a skip input has resConfUnit1");
                 let u = unit1.forward(gpu, k, pass, s)?;
-                let out = Maps::zeros(gpu, "fusion sum", x.batch, x.channels, x.height, x.width)?;
+                let out = Maps::output(gpu, "fusion sum", x.batch, x.channels, x.height, x.width)?;
                 add(gpu, k, pass, &u, x, &out);
                 summed = out;
                 &summed
@@ -943,7 +945,7 @@ impl FusionBlock {
             None => x,
         };
         let y = self.unit2.forward(gpu, k, pass, input)?;
-        let r = Maps::zeros(gpu, "fusion resized", y.batch, y.channels, size.0, size.1)?;
+        let r = Maps::output(gpu, "fusion resized", y.batch, y.channels, size.0, size.1)?;
         k.resample.resize_bilinear(
             gpu,
             pass,
@@ -1083,7 +1085,7 @@ impl Head {
         let (f, g) = (step.frame.shape, step.global.shape);
         let rows = views.start * f.tokens..views.end * f.tokens;
         let both =
-            Tokens::zeros(gpu, "head input", views.end - views.start, f.tokens, f.channels + g.channels)?;
+            Tokens::output(gpu, "head input", views.end - views.start, f.tokens, f.channels + g.channels)?;
         let (frame, global) = (&step.frame.tensor, &step.global.tensor);
         k.layout.concat_channels(gpu, pass, frame, f.channels, global, g.channels, rows, &both.tensor);
         self.norm.forward(gpu, k, pass, &both)
@@ -1130,7 +1132,7 @@ impl Head {
             let projected = self.projects[i].forward(gpu, k, pass, t, Epilogue::Store).map_err(gpu_error)?;
             let s = projected.shape;
             let x = Maps {
-                tensor: gpu.zeros("head level", 4 * s.count())?,
+                tensor: gpu.scratch("head level", 4 * s.count())?,
                 batch: s.batch,
                 channels: s.channels,
                 height: grid.0,
@@ -1153,7 +1155,7 @@ impl Head {
         let path1 = r[0].forward(gpu, k, pass, &path2, Some(&levels[0]), quarter)?;
         let p = self.proj.forward(gpu, k, pass, &path1, false, false, None)?;
         let f = HEAD_SHUFFLE as u32;
-        let out = Maps::zeros(gpu, "head output", p.batch, HEAD_OUT_CHANNELS as u32, height, width)?;
+        let out = Maps::output(gpu, "head output", p.batch, HEAD_OUT_CHANNELS as u32, height, width)?;
         k.resample.pixel_shuffle(gpu, pass, &p.tensor, p.shape(), HEAD_OUT_CHANNELS as u32, f, &out.tensor);
         Ok(out)
     }
@@ -1290,7 +1292,7 @@ impl NetworkGpu {
             )));
         }
         let raw = gpu.upload("images", images)?;
-        let normalised = Maps::zeros(gpu, "normalised images", v, 3, h, w)?;
+        let normalised = Maps::output(gpu, "normalised images", v, 3, h, w)?;
         let k = &self.kernels;
         schedule.stage("inputs", |pass| {
             k.layout.normalise_images(gpu, pass, &raw, normalised.shape(), &normalised.tensor);
@@ -1330,7 +1332,7 @@ impl NetworkGpu {
         let k = &self.kernels;
         let (v, h, w) = (inputs.views, inputs.height, inputs.width);
         let (fh, fw) = self.matcher.out_size(h, w);
-        let features = Maps::zeros(gpu, "matcher features", v, MATCHER_CHANNELS as u32, fh, fw)?;
+        let features = Maps::output(gpu, "matcher features", v, MATCHER_CHANNELS as u32, fh, fw)?;
         let view_bytes = 4 * self.matcher.view_elements(h, w);
         for views in chunks(gpu, "matcher activation of one view", v, view_bytes)? {
             schedule.stage("matcher", |pass| {
@@ -1413,7 +1415,7 @@ impl NetworkGpu {
         let p = self.config.patch as u32;
         let (hc, wc) = (2 * inputs.height / p, 2 * inputs.width / p);
         let costs = gpu.zeros("global cost volume", 4 * grid.cell_count() as u64)?;
-        let volumes = Maps::zeros(gpu, "per-view cost volumes", v, t, hc, wc)?;
+        let volumes = Maps::output(gpu, "per-view cost volumes", v, t, hc, wc)?;
         schedule.stage("cost volume", |pass| {
             k.cost.global(gpu, pass, &grid, &gpu_features, &inputs.cameras, &costs);
             let vp = ViewVolumeParams::new(&grid, 0, v, wc, hc, t);
@@ -1432,7 +1434,7 @@ impl NetworkGpu {
             Err(GeometryError::NoBaseline { .. }) => 1.0,
             Err(e) => return Err(e.into()),
         };
-        let rays = Maps::zeros(gpu, "ray map", inputs.views, 6, inputs.height, inputs.width)?;
+        let rays = Maps::output(gpu, "ray map", inputs.views, 6, inputs.height, inputs.width)?;
         let p = RayMapParams {
             width: inputs.width,
             height: inputs.height,
@@ -1517,7 +1519,7 @@ impl NetworkGpu {
         let k = &self.kernels;
         let grid = self.grid(inputs);
         let (v, h, w) = (inputs.views, inputs.height, inputs.width);
-        let out = Maps::zeros(gpu, "head output", v, HEAD_OUT_CHANNELS as u32, h, w)?;
+        let out = Maps::output(gpu, "head output", v, HEAD_OUT_CHANNELS as u32, h, w)?;
         let view_bytes = 4 * self.head.view_elements(grid, h, w);
         for views in chunks(gpu, "head activation of one view", v, view_bytes)? {
             schedule.stage("head", |pass| {
@@ -1627,7 +1629,7 @@ impl NetworkGpu {
         let head = self.head(&mut schedule, &inputs, &steps)?;
         let mut maps = self.outputs(&mut schedule, &inputs, &head, range)?;
         gpu.wait()?;
-        maps.stages = schedule.stages;
+        maps.stages = std::mem::take(&mut schedule.stages);
         Ok(maps)
     }
 }
