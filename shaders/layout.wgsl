@@ -14,8 +14,8 @@
 //                     norm over channels (a zero vector stays zero); extent = (count, C, h·w,
 //                     first). This is the layout the cost-volume kernels read.
 // Bindings: 0 params, 1 input, 2 addend (strided_copy with has_addend), 3 output (rw).
-// Dispatch: one thread per output element (normalise_features: per pixel),
-//           ceil(count / 64) workgroups, folded.
+// Dispatch: one thread per output element (strided_copy: per run of COPY_RUN along j;
+//           normalise_features: per pixel), ceil(threads / 64) workgroups, folded.
 
 struct Params {
     extent: vec4<u32>,     // B, I, J, and has_addend (strided_copy) or first view (features)
@@ -33,20 +33,32 @@ fn strided(stride: vec4<u32>, index: vec3<u32>) -> u32 {
     return stride.w + dot(stride.xyz, index);
 }
 
+// Consecutive j per strided_copy thread: the index's divisions (scalar on a CPU
+// rasteriser: there is no SIMD integer division) are paid once per run, not per element.
+const COPY_RUN: u32 = 16u;
+
 @compute @workgroup_size(WORKGROUP)
 fn strided_copy(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
                 @builtin(num_workgroups) groups: vec3<u32>) {
     let t = thread_index(wid, lid, groups);
     let e = params.extent;
-    if (t >= e.x * e.y * e.z) {
+    let runs = (e.z + COPY_RUN - 1u) / COPY_RUN;
+    if (t >= e.x * e.y * runs) {
         return;
     }
-    let index = vec3<u32>(t / (e.y * e.z), (t / e.z) % e.y, t % e.z);
-    var value = input[strided(params.in_stride, index)];
-    if (e.w != 0u) {
-        value += addend[strided(params.add_stride, index)];
+    let first = vec3<u32>(t / (e.y * runs), (t / runs) % e.y, (t % runs) * COPY_RUN);
+    let source = strided(params.in_stride, first);
+    let add = strided(params.add_stride, first);
+    let to = strided(params.out_stride, first);
+    for (var r = 0u; r < COPY_RUN; r++) {
+        if (first.z + r < e.z) {
+            var value = input[source + r * params.in_stride.z];
+            if (e.w != 0u) {
+                value += addend[add + r * params.add_stride.z];
+            }
+            output[to + r * params.out_stride.z] = value;
+        }
     }
-    output[strided(params.out_stride, index)] = value;
 }
 
 const IMAGE_MEAN = vec3<f32>(0.485, 0.456, 0.406);

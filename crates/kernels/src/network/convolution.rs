@@ -83,7 +83,8 @@ pub enum ConvVariant {
     /// subgroup load two vec4 each of and broadcast: CPU rasterisers with subgroups.
     /// Where Cin is a multiple of 4 (and the weights fit a texture) the convolution runs
     /// instead as an implicit GEMM on the subgroup matmul's blocks with texel weights
-    /// (convolution_gemm_subgroups.wgsl).
+    /// (convolution_gemm_subgroups.wgsl). With 3 or 6 channels (the patch embeds, the
+    /// stem) quads padded with zero channels were no faster than conv2d_subgroups.
     Subgroups,
 }
 
@@ -738,7 +739,6 @@ mod tests {
                 let input = gpu.upload("x", &x.data).unwrap();
                 let bias = b.as_ref().map(|b| gpu.upload("bias", &b.data).unwrap());
                 let residual = r.as_ref().map(|r| gpu.upload("residual", &r.data).unwrap());
-                let output = gpu.zeros("y", want.numel() as u64 * 4).unwrap();
                 let shape = ImageShape {
                     batch: case.batch as u32,
                     height: case.height as u32,
@@ -751,42 +751,45 @@ mod tests {
                     residual: residual.as_ref(),
                     layout: case.layout,
                 };
-                run(gpu, |pass| {
-                    let packed = kernel
-                        .conv2d_weights(
+                // Both weight forms: the variant's own (the implicit GEMM's texels for
+                // Subgroups) and convolution.wgsl's packed one (which Subgroups runs with
+                // conv2d_subgroups, its kernel where the texels would not fit).
+                for own in [true, false] {
+                    let output = gpu.zeros("y", want.numel() as u64 * 4).unwrap();
+                    let weight = gpu.upload("w", &w.data).unwrap();
+                    run(gpu, |pass| {
+                        let (cout, cin, k) = (case.cout as u32, case.cin as u32, case.kernel as u32);
+                        let packed = match own {
+                            true => kernel.conv2d_weights(gpu, pass, "w", &w.data, cout, cin, k),
+                            false => kernel.pack_conv2d(gpu, pass, &weight, cout, cin, k),
+                        }
+                        .unwrap();
+                        let gemm = own && variant == ConvVariant::Subgroups && case.cin % 4 == 0;
+                        assert_eq!(matches!(packed.weights, ConvWeights::Texels(_)), gemm, "case {i}");
+                        kernel.conv2d(
                             gpu,
                             pass,
-                            "w",
-                            &w.data,
-                            case.cout as u32,
-                            case.cin as u32,
-                            case.kernel as u32,
-                        )
-                        .unwrap();
-                    let gemm = variant == ConvVariant::Subgroups && case.cin % 4 == 0;
-                    assert_eq!(matches!(packed.weights, ConvWeights::Texels(_)), gemm, "case {i}");
-                    kernel.conv2d(
-                        gpu,
-                        pass,
-                        &packed,
-                        &input,
-                        shape,
-                        case.stride as u32,
-                        case.padding as u32,
-                        &fusion,
-                        &output,
+                            &packed,
+                            &input,
+                            shape,
+                            case.stride as u32,
+                            case.padding as u32,
+                            &fusion,
+                            &output,
+                        );
+                    });
+                    // f32 sums of up to 588 products (weights O(1/√taps), inputs O(1), so
+                    // partial sums O(1)) against f64 sums: rounding grows like √taps·ulp ≈
+                    // 1.5e-6 (5e-7 observed). 5e-6 leaves a margin and still catches a
+                    // misplaced tap (≳ 1e-2).
+                    assert_close(
+                        &format!("{variant:?} case {i}, own weights {own}"),
+                        &gpu.read::<f32>(&output).unwrap(),
+                        &want.data,
+                        5e-6,
+                        5e-6,
                     );
-                });
-                // f32 sums of up to 588 products (weights O(1/√taps), inputs O(1), so partial
-                // sums O(1)) against f64 sums: rounding grows like √taps·ulp ≈ 1.5e-6 (5e-7
-                // observed). 5e-6 leaves a margin and still catches a misplaced tap (≳ 1e-2).
-                assert_close(
-                    &format!("{variant:?} case {i}"),
-                    &gpu.read::<f32>(&output).unwrap(),
-                    &want.data,
-                    5e-6,
-                    5e-6,
-                );
+                }
             }
         }
     }

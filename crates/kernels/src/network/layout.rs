@@ -10,6 +10,8 @@ use bytemuck::{Pod, Zeroable};
 use s2smvs_runtime::{Gpu, Tensor};
 
 const FILE: &str = "layout.wgsl";
+/// Mirror of layout.wgsl's COPY_RUN: consecutive elements per strided_copy thread.
+const COPY_RUN: u64 = 16;
 
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
@@ -93,8 +95,8 @@ impl Layout {
             (2, addend.map_or(input, |(a, _)| a).binding()),
             (3, output.binding()),
         ];
-        let count = extent.iter().map(|e| *e as u64).product();
-        self.shader.dispatch(gpu, pass, "strided_copy", &bindings, count);
+        let runs = extent[0] as u64 * extent[1] as u64 * (extent[2] as u64).div_ceil(COPY_RUN);
+        self.shader.dispatch(gpu, pass, "strided_copy", &bindings, runs);
     }
 
     /// Tokens `[B, N, C]` → channel-first `[B, C, N]` (`[B, C, h, w]` with N = h·w).
