@@ -18,7 +18,8 @@
 //! writing row ranges of their whole input and output; attention over q, k and v kept
 //! as three tensors (the fused qkv `[V·N, 3C]` does not fit at 16 base-size views, each
 //! third does); the per-view convolution stages (matcher, head) over chunks of views,
-//! one submission each so that a chunk's activations are freed once it has run. What
+//! one submission each so that a chunk's activations are freed once it has run (the
+//! head one view at a time, [`HEAD_CHUNK_VIEWS`]). What
 //! still does not fit (a whole per-view input, or one view's largest activation) is
 //! refused by name with [`GpuError::TensorTooLarge`].
 
@@ -51,6 +52,14 @@ use std::ops::Range;
 use s2smvs_runtime::wgpu;
 
 type Pass<'p> = wgpu::ComputePass<'p>;
+
+/// Views per submission of the head. Its chunks then repeat the same tensor sizes, so
+/// after the first each runs on the scratch buffers of the one before instead of fresh
+/// ones (whose zeroing and page faults were a sixth of a 4-view head on lavapipe), and
+/// its working set stays one view's: the forward's peak memory was the head's (4 views:
+/// 1232 MiB with all views at once, 1007 with two per chunk, 942 with one, all at the
+/// same speed).
+const HEAD_CHUNK_VIEWS: u64 = 1;
 
 /// Channel-first feature maps `[B, C, H, W]` on the GPU.
 pub struct Maps {
@@ -1521,7 +1530,10 @@ impl NetworkGpu {
         let (v, h, w) = (inputs.views, inputs.height, inputs.width);
         let out = Maps::output(gpu, "head output", v, HEAD_OUT_CHANNELS as u32, h, w)?;
         let view_bytes = 4 * self.head.view_elements(grid, h, w);
-        for views in chunks(gpu, "head activation of one view", v, view_bytes)? {
+        let per_binding = chunks(gpu, "head activation of one view", v, view_bytes)?;
+        let chunk = longest(&per_binding).min(HEAD_CHUNK_VIEWS) as usize;
+        for first in (0..v).step_by(chunk) {
+            let views = first..(first + chunk as u32).min(v);
             schedule.stage("head", |pass| {
                 let first = views.start;
                 let part = self.head.forward(gpu, k, pass, steps, views, grid, h, w).map_err(gpu_error)?;
