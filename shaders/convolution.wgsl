@@ -128,12 +128,9 @@ fn output_index(b: u32, oy: u32, ox: u32, slice: u32, co: u32) -> u32 {
     return (b * params.out_channels + co) * plane + y * params.out_width + x;
 }
 
-// The epilogue shared by both variants: bias, residual, relu_out, store.
-fn store(b: u32, oy: u32, ox: u32, slice: u32, co: u32, sum: f32) {
-    if (co >= params.out_channels) {
-        return;
-    }
-    let index = output_index(b, oy, ox, slice, co);
+// The epilogue shared by every variant: bias, residual, relu_out, store at `index`
+// (output channel `co`).
+fn store_at(index: u32, co: u32, sum: f32) {
     var value = sum;
     if (has(HAS_BIAS)) {
         value += bias[co];
@@ -145,6 +142,13 @@ fn store(b: u32, oy: u32, ox: u32, slice: u32, co: u32, sum: f32) {
         value = max(value, 0.0);
     }
     output[index] = value;
+}
+
+fn store(b: u32, oy: u32, ox: u32, slice: u32, co: u32, sum: f32) {
+    if (co >= params.out_channels) {
+        return;
+    }
+    store_at(output_index(b, oy, ox, slice, co), co, sum);
 }
 
 struct GridPixel {

@@ -22,7 +22,7 @@
 //   per thread, K staged through workgroup memory 16 at a time.
 //   Dispatch: (ceil(N/64), ceil(M/64), 1) workgroups.
 
-struct Params {
+struct MatmulParams {
     rows: u32,     // M
     inner: u32,    // K, a multiple of 4
     cols: u32,     // N
@@ -38,33 +38,33 @@ const EPILOGUE_GELU: u32 = 2u;
 const EPILOGUE_RESIDUAL: u32 = 4u;
 const EPILOGUE_GAMMA: u32 = 8u;
 
-@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(0) var<uniform> matmul_params: MatmulParams;
 @group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> weight: array<vec4<f32>>;
-@group(0) @binding(3) var<storage, read> bias: array<f32>;
+@group(0) @binding(3) var<storage, read> matmul_bias: array<f32>;
 @group(0) @binding(4) var<storage, read> gamma: array<f32>;
 @group(0) @binding(5) var<storage, read_write> y: array<f32>;
 
-fn has(flag: u32) -> bool {
-    return (params.epilogue & flag) != 0u;
+fn epilogue_has(flag: u32) -> bool {
+    return (matmul_params.epilogue & flag) != 0u;
 }
 
 // Applies the epilogue to the product `v` of output (row, col) and stores it; outputs
 // outside Y (the padding of edge blocks and tiles) are dropped.
 fn store_output(row: u32, col: u32, v: f32) {
-    if (row >= params.rows || col >= params.cols) {
+    if (row >= matmul_params.rows || col >= matmul_params.cols) {
         return;
     }
     var out = v;
-    if (has(EPILOGUE_BIAS)) {
-        out += bias[col];
+    if (epilogue_has(EPILOGUE_BIAS)) {
+        out += matmul_bias[col];
     }
-    if (has(EPILOGUE_GELU)) {
+    if (epilogue_has(EPILOGUE_GELU)) {
         out = gelu(out);
     }
-    let index = (params.y_row + row) * params.cols + col;
-    if (has(EPILOGUE_RESIDUAL)) {
-        let scale = select(1.0, gamma[col], has(EPILOGUE_GAMMA));
+    let index = (matmul_params.y_row + row) * matmul_params.cols + col;
+    if (epilogue_has(EPILOGUE_RESIDUAL)) {
+        let scale = select(1.0, gamma[col], epilogue_has(EPILOGUE_GAMMA));
         out = y[index] + scale * out;
     }
     y[index] = out;
@@ -160,15 +160,15 @@ fn matmul_registers(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
     // Neighbouring lanes take neighbouring blocks of one block row: they read the same
     // rows of X. Threads past the last block compute a clamped copy of it and store
     // nothing.
-    let blocks_n = (params.cols + BLOCK_COLS - 1u) / BLOCK_COLS;
+    let blocks_n = (matmul_params.cols + BLOCK_COLS - 1u) / BLOCK_COLS;
     let row = (i / blocks_n) * BLOCK_ROWS;
     let col = (i % blocks_n) * BLOCK_COLS;
-    let m = params.rows;
-    let n = params.cols;
-    let k4 = params.inner / 4u;
+    let m = matmul_params.rows;
+    let n = matmul_params.cols;
+    let k4 = matmul_params.inner / 4u;
     let w = StripOffsets(quad_offsets(col, n, k4), quad_offsets(col + 4u, n, k4),
                          quad_offsets(col + 8u, n, k4), quad_offsets(col + 12u, n, k4));
-    let xs = vec4(params.x_row * k4);
+    let xs = vec4(matmul_params.x_row * k4);
     let x0 = xs + quad_offsets(row, m, k4); let x1 = xs + quad_offsets(row + 4u, m, k4);
     let x2 = xs + quad_offsets(row + 8u, m, k4); let x3 = xs + quad_offsets(row + 12u, m, k4);
     let x4 = xs + quad_offsets(row + 16u, m, k4); let x5 = xs + quad_offsets(row + 20u, m, k4);
@@ -199,22 +199,22 @@ fn matmul_registers(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
 
 // ---- matmul_tiled ----------------------------------------------------------------------
 
-const TILE: u32 = 64u;     // output rows and columns per workgroup
-const TILE_K: u32 = 16u;   // K per stage
+const MATMUL_TILE: u32 = 64u;     // output rows and columns per workgroup
+const MATMUL_TILE_K: u32 = 16u;   // K per stage
 const SIDE: u32 = 16u;     // threads per side of the workgroup
-const TILE_QUADS: u32 = 16u; // TILE / 4
+const TILE_QUADS: u32 = 16u; // MATMUL_TILE / 4
 
 // The two staged tiles, K-major: tiles[k * 16 + r] holds rows 4r..4r+3 of the X tile at
 // k (W's tile follows at W_TILE), so a thread reads its 4 rows and 4 columns as one vec4
 // per k.
-const W_TILE: u32 = 256u; // TILE_K * TILE_QUADS
+const W_TILE: u32 = 256u; // MATMUL_TILE_K * TILE_QUADS
 var<workgroup> tiles: array<vec4<f32>, 512>;
 
-// Thread t stages the vec4 of tile row t/4 at K-quad t%4 of the TILE x TILE_K block at
+// Thread t stages the vec4 of tile row t/4 at K-quad t%4 of the MATMUL_TILE x MATMUL_TILE_K block at
 // (first, k0) of a [rows, K/4] matrix that starts at row `start` of its buffer: its
 // offset there (clamped) and whether it exists (rows and K past the end stage zeros).
 fn stage_source(start: u32, first: u32, rows: u32, k0: u32, t: u32) -> vec2<u32> {
-    let k4 = params.inner / 4u;
+    let k4 = matmul_params.inner / 4u;
     let row = first + t / 4u;
     let kq = k0 / 4u + t % 4u;
     let inside = row < rows && kq < k4;
@@ -235,17 +235,17 @@ fn stage(v: vec4<f32>, base: u32, t: u32) {
 @compute @workgroup_size(16, 16)
 fn matmul_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
     let t = lid.y * SIDE + lid.x;
-    let row0 = wid.y * TILE;
-    let col0 = wid.x * TILE;
+    let row0 = wid.y * MATMUL_TILE;
+    let col0 = wid.x * MATMUL_TILE;
     // acc[j][q] = Y[row0 + 4·lid.y + q, col0 + 4·lid.x + j]
     var acc = mat4x4<f32>();
-    for (var k0 = 0u; k0 < params.inner; k0 += TILE_K) {
-        let from_x = stage_source(params.x_row, row0, params.rows, k0, t);
+    for (var k0 = 0u; k0 < matmul_params.inner; k0 += MATMUL_TILE_K) {
+        let from_x = stage_source(matmul_params.x_row, row0, matmul_params.rows, k0, t);
         stage(select(vec4<f32>(), x[from_x.x], from_x.y != 0u), 0u, t);
-        let from_w = stage_source(0u, col0, params.cols, k0, t);
+        let from_w = stage_source(0u, col0, matmul_params.cols, k0, t);
         stage(select(vec4<f32>(), weight[from_w.x], from_w.y != 0u), W_TILE, t);
         workgroupBarrier();
-        for (var k = 0u; k < TILE_K; k++) {
+        for (var k = 0u; k < MATMUL_TILE_K; k++) {
             let xs = tiles[k * TILE_QUADS + lid.y];
             let ws = tiles[W_TILE + k * TILE_QUADS + lid.x];
             acc[0] = fma(xs, vec4(ws.x), acc[0]);

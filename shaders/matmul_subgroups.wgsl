@@ -1,6 +1,6 @@
 // matmul_subgroups.wgsl — matmul.wgsl's Linear layer Y = X·Wᵀ + b with its epilogues, for
 // CPU rasterisers whose subgroups are SUBGROUP_LANES = 8 lanes (lavapipe at 256 bits).
-// matmul.wgsl is compiled in front of this file: the same Params, bindings, epilogue and
+// matmul.wgsl is compiled in front of this file: the same MatmulParams, bindings, epilogue and
 // helpers; only the division of the work differs. It is a module of its own because a
 // module that uses subgroup builtins does not validate on a device without the subgroup
 // feature, where matmul.wgsl's variants must still run.
@@ -81,6 +81,19 @@ fn rows16_step(acc: Rows16, x: Quads16, w: Pair) -> Rows16 {
                   pair_step(acc.p3, x.x3, w));
 }
 
+// A lane's 64 x 8 block of Y as 32 quads, for a store that loops over them: an epilogue
+// (GELU's erf above all) stored in a loop is compiled 16 times rather than once per
+// output; the fully unrolled store made the whole matmul ~10% slower on lavapipe. Quad i
+// holds rows 4·(i / 2) … and columns 4·(i % 2) … of the block, entry [j][q] = (row q,
+// column j).
+fn block_quads(a0: Rows16, a1: Rows16, a2: Rows16, a3: Rows16) -> array<mat4x4<f32>, 32> {
+    return array<mat4x4<f32>, 32>(
+        a0.p0.q0, a0.p0.q1, a0.p1.q0, a0.p1.q1, a0.p2.q0, a0.p2.q1, a0.p3.q0, a0.p3.q1,
+        a1.p0.q0, a1.p0.q1, a1.p1.q0, a1.p1.q1, a1.p2.q0, a1.p2.q1, a1.p3.q0, a1.p3.q1,
+        a2.p0.q0, a2.p0.q1, a2.p1.q0, a2.p1.q1, a2.p2.q0, a2.p2.q1, a2.p3.q0, a2.p3.q1,
+        a3.p0.q0, a3.p0.q1, a3.p1.q0, a3.p1.q1, a3.p2.q0, a3.p2.q1, a3.p3.q0, a3.p3.q1);
+}
+
 @compute @workgroup_size(WORKGROUP)
 fn matmul_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
                     @builtin(num_workgroups) groups: vec3<u32>,
@@ -89,18 +102,18 @@ fn matmul_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
     // Neighbouring subgroups take neighbouring blocks of one block row: the same rows of
     // X. Subgroups past the last block compute a clamped copy of it and store nothing;
     // every lane runs every broadcast, so no lane may leave early.
-    let blocks_n = (params.cols + SUBGROUP_LANES * LANE_COLS - 1u) / (SUBGROUP_LANES * LANE_COLS);
+    let blocks_n = (matmul_params.cols + SUBGROUP_LANES * LANE_COLS - 1u) / (SUBGROUP_LANES * LANE_COLS);
     let row = (subgroup / blocks_n) * SUBGROUP_ROWS;
     let col = (subgroup % blocks_n) * SUBGROUP_LANES * LANE_COLS + lane * LANE_COLS;
-    let m = params.rows;
-    let n = params.cols;
-    let k4 = params.inner / 4u;
+    let m = matmul_params.rows;
+    let n = matmul_params.cols;
+    let k4 = matmul_params.inner / 4u;
     let w0 = quad_rows(col, n);
     let w1 = quad_rows(col + 4u, n);
     // This lane's rows of the block: row + lane + 8t for t = 0 … 7 (clamped like x_quad's).
     let steps = vec4(0u, 8u, 16u, 24u);
     let last = vec4(m - 1u);
-    let xs = vec4(params.x_row * k4);
+    let xs = vec4(matmul_params.x_row * k4);
     let lo = xs + min(vec4(row + lane) + steps, last) * k4;
     let hi = xs + min(vec4(row + lane + 32u) + steps, last) * k4;
     var a0: Rows16; var a1: Rows16; var a2: Rows16; var a3: Rows16;
@@ -111,15 +124,7 @@ fn matmul_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
         a2 = rows16_step(a2, shared_rows(x[hi.x + k], x[hi.y + k]), wk);
         a3 = rows16_step(a3, shared_rows(x[hi.z + k], x[hi.w + k]), wk);
     }
-    // Stored from an array in a loop, so that the epilogue (GELU's erf above all) is
-    // compiled 16 times rather than once per output: the fully unrolled store made the
-    // whole kernel ~10% slower on lavapipe. Quad i holds rows 4·(i / 2) … and columns
-    // 4·(i % 2) … of the lane's block.
-    var quads = array<mat4x4<f32>, 32>(
-        a0.p0.q0, a0.p0.q1, a0.p1.q0, a0.p1.q1, a0.p2.q0, a0.p2.q1, a0.p3.q0, a0.p3.q1,
-        a1.p0.q0, a1.p0.q1, a1.p1.q0, a1.p1.q1, a1.p2.q0, a1.p2.q1, a1.p3.q0, a1.p3.q1,
-        a2.p0.q0, a2.p0.q1, a2.p1.q0, a2.p1.q1, a2.p2.q0, a2.p2.q1, a2.p3.q0, a2.p3.q1,
-        a3.p0.q0, a3.p0.q1, a3.p1.q0, a3.p1.q1, a3.p2.q0, a3.p2.q1, a3.p3.q0, a3.p3.q1);
+    var quads = block_quads(a0, a1, a2, a3);
     for (var i = 0u; i < 32u; i++) {
         store_quad(row + 4u * (i / 2u), col + 4u * (i % 2u), quads[i]);
     }

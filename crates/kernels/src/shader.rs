@@ -33,7 +33,10 @@ const DEPENDENCIES: &[(&str, &[&str])] = &[
     ("matmul_subgroups.wgsl", &["elementwise.wgsl", "matmul.wgsl"]),
     ("attention_subgroups.wgsl", &["attention.wgsl"]),
     ("convolution_subgroups.wgsl", &["convolution.wgsl"]),
-    ("convolution_gemm_subgroups.wgsl", &["elementwise.wgsl", "matmul.wgsl", "matmul_subgroups.wgsl"]),
+    (
+        "convolution_gemm_subgroups.wgsl",
+        &["elementwise.wgsl", "matmul.wgsl", "matmul_subgroups.wgsl", "convolution.wgsl"],
+    ),
 ];
 
 /// Families that use subgroup builtins: they validate only on devices with the subgroup

@@ -193,18 +193,29 @@ impl Gpu {
         Tensor { buffer, bytes, name: name.to_string(), tracker: self.memory.clone(), scratch: false }
     }
 
-    /// A zero-initialised storage tensor of `bytes` (rounded up to 4; at least 4).
-    pub fn zeros(&self, name: &str, bytes: u64) -> Result<Tensor, GpuError> {
+    /// `bytes` rounded up to 4 (at least 4), refused past the binding limit.
+    fn storage_size(&self, name: &str, bytes: u64) -> Result<u64, GpuError> {
         let bytes = bytes.max(4).div_ceil(4) * 4;
         self.check_size(name, bytes)?;
-        let buffer = self.checked(name, || {
+        Ok(bytes)
+    }
+
+    /// A new storage buffer, zeroed by wgpu on first use.
+    fn storage_buffer(&self, name: &str, bytes: u64) -> Result<wgpu::Buffer, GpuError> {
+        self.checked(name, || {
             self.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some(name),
                 size: bytes,
                 usage: STORAGE,
                 mapped_at_creation: false,
             })
-        })?;
+        })
+    }
+
+    /// A zero-initialised storage tensor of `bytes` (rounded up to 4; at least 4).
+    pub fn zeros(&self, name: &str, bytes: u64) -> Result<Tensor, GpuError> {
+        let bytes = self.storage_size(name, bytes)?;
+        let buffer = self.storage_buffer(name, bytes)?;
         Ok(self.track(name, buffer, bytes))
     }
 
@@ -212,24 +223,16 @@ impl Gpu {
     /// unspecified: for the output of a kernel that writes all of it. On the thread of
     /// the one open [`crate::Schedule`] it takes the buffer of a dropped scratch tensor
     /// of the same size where there is one; where there is none, the kept buffers are
-    /// freed before a new one is made. A fresh buffer is zeroed by wgpu on first use and
-    /// its pages are faulted in by the driver, which on lavapipe cost about as much as
-    /// the kernels between the trunk's steps and a tenth of the head's time
-    /// (`cargo xtask bench-network --kernel-profile`, time outside dispatches).
+    /// freed before a new one is made. A fresh buffer costs wgpu's zeroing and the
+    /// driver's page faults, outside any dispatch: 7% of an 8-view network forward on
+    /// lavapipe when every output was fresh (`cargo xtask bench-network
+    /// --kernel-profile`, time outside dispatches).
     pub fn scratch(&self, name: &str, bytes: u64) -> Result<Tensor, GpuError> {
-        let bytes = bytes.max(4).div_ceil(4) * 4;
-        self.check_size(name, bytes)?;
+        let bytes = self.storage_size(name, bytes)?;
         let buffer = match self.memory.reuse(bytes) {
             Some(buffer) => buffer,
             None => {
-                let buffer = self.checked(name, || {
-                    self.device.create_buffer(&wgpu::BufferDescriptor {
-                        label: Some(name),
-                        size: bytes,
-                        usage: STORAGE,
-                        mapped_at_creation: false,
-                    })
-                })?;
+                let buffer = self.storage_buffer(name, bytes)?;
                 self.memory.allocate(bytes);
                 buffer
             }
