@@ -1,5 +1,6 @@
 // matmul.wgsl — the Linear layer Y[M,N] = X[M,K] · Wᵀ + b (MODEL.md §5), W in PyTorch
-// layout [N,K] row-major, with an optional fused epilogue applied per output element:
+// layout [N,K] row-major, with an optional fused epilogue applied per output element,
+// fixed per pipeline by the override EPILOGUE (the host compiles each combination):
 //   bias:      v += b[n]
 //   GELU:      v = gelu(v)            (exact erf form, elementwise.wgsl, compiled before this file)
 //   residual:  y = y_in + gamma[n]·v   (in place: Y holds the residual on entry; gamma
@@ -23,15 +24,20 @@
 //   Dispatch: (ceil(N/64), ceil(M/64), 1) workgroups.
 
 struct MatmulParams {
-    rows: u32,     // M
-    inner: u32,    // K, a multiple of 4
-    cols: u32,     // N
-    epilogue: u32, // EPILOGUE_* bits
-    x_row: u32,    // first row of X read
-    y_row: u32,    // first row of Y written
+    rows: u32,  // M
+    inner: u32, // K, a multiple of 4
+    cols: u32,  // N
+    x_row: u32, // first row of X read
+    y_row: u32, // first row of Y written
     _pad0: u32,
     _pad1: u32,
+    _pad2: u32,
 }
+
+// The EPILOGUE_* bits, fixed per pipeline (the host compiles one per combination):
+// lavapipe runs both sides of every branch, so a path compiled in but not taken would
+// still cost every output its work.
+override EPILOGUE: u32 = 0u;
 
 const EPILOGUE_BIAS: u32 = 1u;
 const EPILOGUE_GELU: u32 = 2u;
@@ -46,25 +52,45 @@ const EPILOGUE_GAMMA: u32 = 8u;
 @group(0) @binding(5) var<storage, read_write> y: array<f32>;
 
 fn epilogue_has(flag: u32) -> bool {
-    return (matmul_params.epilogue & flag) != 0u;
+    return (EPILOGUE & flag) != 0u;
 }
 
-// Applies the epilogue to the product `v` of output (row, col) and stores it; outputs
-// outside Y (the padding of edge blocks and tiles) are dropped.
-fn store_output(row: u32, col: u32, v: f32) {
+// The bias and gamma of the 4 columns from `col` (clamped to Y's), 0 and 1 where the
+// epilogue has none. Loaded once per column rather than per output: every storage load
+// on lavapipe is a loop over the lanes.
+struct ColumnTerms {
+    bias: vec4<f32>,
+    gamma: vec4<f32>,
+}
+
+fn column_terms(col: u32) -> ColumnTerms {
+    let c = min(vec4(col) + vec4(0u, 1u, 2u, 3u), vec4(matmul_params.cols - 1u));
+    var t = ColumnTerms(vec4(0.0), vec4(1.0));
+    if (epilogue_has(EPILOGUE_BIAS)) {
+        t.bias = vec4(matmul_bias[c.x], matmul_bias[c.y], matmul_bias[c.z], matmul_bias[c.w]);
+    }
+    if (epilogue_has(EPILOGUE_GAMMA)) {
+        t.gamma = vec4(gamma[c.x], gamma[c.y], gamma[c.z], gamma[c.w]);
+    }
+    return t;
+}
+
+// Applies the epilogue to the product `v` of output (row, col), whose column has `bias`
+// and `scale` (column_terms), and stores it; outputs outside Y (the padding of edge
+// blocks and tiles) are dropped.
+fn store_output(row: u32, col: u32, v: f32, bias: f32, scale: f32) {
     if (row >= matmul_params.rows || col >= matmul_params.cols) {
         return;
     }
     var out = v;
     if (epilogue_has(EPILOGUE_BIAS)) {
-        out += matmul_bias[col];
+        out += bias;
     }
     if (epilogue_has(EPILOGUE_GELU)) {
         out = gelu(out);
     }
     let index = (matmul_params.y_row + row) * matmul_params.cols + col;
     if (epilogue_has(EPILOGUE_RESIDUAL)) {
-        let scale = select(1.0, gamma[col], epilogue_has(EPILOGUE_GAMMA));
         out = y[index] + scale * out;
     }
     y[index] = out;
@@ -135,19 +161,20 @@ fn strip_step(acc: Strip, xt: mat4x4<f32>, w: Strip) -> Strip {
     return Strip(mac(acc.q0, xt, w.q0), mac(acc.q1, xt, w.q1), mac(acc.q2, xt, w.q2), mac(acc.q3, xt, w.q3));
 }
 
-fn store_quad(row: u32, col: u32, acc: mat4x4<f32>) {
+// A quad of outputs at (row, col) whose 4 columns have `terms` (column_terms(col)).
+fn store_quad(row: u32, col: u32, acc: mat4x4<f32>, terms: ColumnTerms) {
     for (var j = 0u; j < 4u; j++) {
         for (var q = 0u; q < 4u; q++) {
-            store_output(row + q, col + j, acc[j][q]);
+            store_output(row + q, col + j, acc[j][q], terms.bias[j], terms.gamma[j]);
         }
     }
 }
 
 fn store_strip(row: u32, col: u32, acc: Strip) {
-    store_quad(row, col, acc.q0);
-    store_quad(row, col + 4u, acc.q1);
-    store_quad(row, col + 8u, acc.q2);
-    store_quad(row, col + 12u, acc.q3);
+    store_quad(row, col, acc.q0, column_terms(col));
+    store_quad(row, col + 4u, acc.q1, column_terms(col + 4u));
+    store_quad(row, col + 8u, acc.q2, column_terms(col + 8u));
+    store_quad(row, col + 12u, acc.q3, column_terms(col + 12u));
 }
 
 const BLOCK_ROWS: u32 = 32u;
@@ -255,5 +282,5 @@ fn matmul_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
         }
         workgroupBarrier();
     }
-    store_quad(row0 + 4u * lid.y, col0 + 4u * lid.x, acc);
+    store_quad(row0 + 4u * lid.y, col0 + 4u * lid.x, acc, column_terms(col0 + 4u * lid.x));
 }

@@ -125,7 +125,11 @@ fn matmul_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
         a3 = rows16_step(a3, shared_rows(x[hi.z + k], x[hi.w + k]), wk);
     }
     var quads = block_quads(a0, a1, a2, a3);
+    let left = column_terms(col);
+    let right = column_terms(col + 4u);
     for (var i = 0u; i < 32u; i++) {
-        store_quad(row + 4u * (i / 2u), col + 4u * (i % 2u), quads[i]);
+        let odd = i % 2u == 1u;
+        let terms = ColumnTerms(select(left.bias, right.bias, odd), select(left.gamma, right.gamma, odd));
+        store_quad(row + 4u * (i / 2u), col + 4u * (i % 2u), quads[i], terms);
     }
 }

@@ -10,7 +10,7 @@
 use crate::flag;
 use s2smvs_kernels::network::attention::{Attention, AttentionShape, AttentionVariant};
 use s2smvs_kernels::network::elementwise::Elementwise;
-use s2smvs_kernels::network::matmul::{Matmul, MatmulShape, MatmulVariant};
+use s2smvs_kernels::network::matmul::{Epilogue, Matmul, MatmulShape, MatmulVariant};
 use s2smvs_kernels::KernelVariants;
 use s2smvs_runtime::{Gpu, GpuError};
 
@@ -43,22 +43,31 @@ fn measure(gpu: &Gpu, views: u32, global_tokens: u32, repeats: u32, both: bool) 
     let all_rows = views * VIEW_TOKENS;
     for variant in std::iter::once(native).chain(others) {
         let matmul = Matmul::with_variant(gpu, variant)?;
-        let mut shapes = vec![(VIEW_TOKENS, DIM, DIM), (VIEW_TOKENS, DIM, MLP), (VIEW_TOKENS, MLP, DIM)];
-        // All views' tokens at once where the tensors fit one binding (qkv and proj; the
-        // MLP's 3072-wide activations of 12512 tokens exceed 128 MiB on lavapipe).
-        shapes.extend([(all_rows, DIM, DIM), (all_rows, DIM, 3 * DIM)]);
-        for (rows, inner, cols) in shapes {
-            let shape = MatmulShape { rows, inner, cols };
-            let bytes = 4 * rows as u64 * inner.max(cols) as u64;
-            if bytes > gpu.report.max_storage_binding {
-                println!(
-                    "matmul {variant:?} {rows}x{inner}x{cols}: skipped ({} MiB > binding limit)",
-                    bytes >> 20
-                );
-                continue;
+        let gamma = gpu.zeros("bench gamma", 4 * MLP as u64)?;
+        let residual = Epilogue::Residual { gamma: Some(&gamma) };
+        // A ViT-B block's Linear layers with the epilogues the forward fuses into them,
+        // per view and, where the tensors fit one binding, for all views' tokens at once
+        // (the MLP's 3072-wide activations of 12512 tokens exceed 128 MiB on lavapipe).
+        let layers = [
+            ("qkv", DIM, 3 * DIM, Epilogue::Store),
+            ("proj", DIM, DIM, residual),
+            ("fc1", DIM, MLP, Epilogue::Gelu),
+            ("fc2", MLP, DIM, residual),
+        ];
+        for rows in [VIEW_TOKENS, all_rows] {
+            for (layer, inner, cols, epilogue) in layers {
+                let shape = MatmulShape { rows, inner, cols };
+                let bytes = 4 * rows as u64 * inner.max(cols) as u64;
+                if bytes > gpu.report.max_storage_binding {
+                    println!(
+                        "matmul {variant:?} {layer} {rows}x{inner}x{cols}: skipped ({} MiB > binding limit)",
+                        bytes >> 20
+                    );
+                    continue;
+                }
+                let gflops = matmul.benchmark(gpu, shape, epilogue, repeats)?;
+                println!("matmul {variant:?} {layer} M={rows} K={inner} N={cols}: {gflops:.1} GFLOP/s");
             }
-            let gflops = matmul.benchmark(gpu, shape, repeats)?;
-            println!("matmul {variant:?} M={rows} K={inner} N={cols}: {gflops:.1} GFLOP/s");
         }
     }
 

@@ -16,7 +16,7 @@
 //! [`ShapeError`] and [`seconds_per_run`] serve the attention, normalization and
 //! elementwise bindings too.
 
-use crate::{KernelVariants, Shader};
+use crate::{KernelVariants, Shader, Variant};
 use bytemuck::{Pod, Zeroable};
 use s2smvs_runtime::{Gpu, GpuError, Tensor, Texels};
 use std::sync::OnceLock;
@@ -32,6 +32,49 @@ const EPILOGUE_BIAS: u32 = 1;
 const EPILOGUE_GELU: u32 = 2;
 const EPILOGUE_RESIDUAL: u32 = 4;
 const EPILOGUE_GAMMA: u32 = 8;
+
+/// The epilogue combinations, each compiled as its own pipeline with matmul.wgsl's
+/// `EPILOGUE` set to its bits: lavapipe runs both sides of every branch, so a path
+/// compiled in but not taken (GELU, the residual's loads) costs every output its work.
+/// Without them a bias-only matmul ran ~20% faster at ViT-B shapes.
+const FUSIONS: [u32; 8] = [
+    0,
+    EPILOGUE_BIAS,
+    EPILOGUE_GELU,
+    EPILOGUE_BIAS | EPILOGUE_GELU,
+    EPILOGUE_RESIDUAL,
+    EPILOGUE_BIAS | EPILOGUE_RESIDUAL,
+    EPILOGUE_RESIDUAL | EPILOGUE_GAMMA,
+    EPILOGUE_BIAS | EPILOGUE_RESIDUAL | EPILOGUE_GAMMA,
+];
+
+/// `EPILOGUE` for each of [`FUSIONS`] (pipeline constants are static slices).
+const FUSION_CONSTANTS: [&[(&str, f64)]; 8] = [
+    &[("EPILOGUE", 0.0)],
+    &[("EPILOGUE", 1.0)],
+    &[("EPILOGUE", 2.0)],
+    &[("EPILOGUE", 3.0)],
+    &[("EPILOGUE", 4.0)],
+    &[("EPILOGUE", 5.0)],
+    &[("EPILOGUE", 12.0)],
+    &[("EPILOGUE", 13.0)],
+];
+
+/// Pipeline labels of `entry` for each of [`FUSIONS`]: the kernel profile names them.
+macro_rules! fused_labels {
+    ($entry:literal) => {
+        [
+            $entry,
+            concat!($entry, " +bias"),
+            concat!($entry, " +gelu"),
+            concat!($entry, " +bias +gelu"),
+            concat!($entry, " +residual"),
+            concat!($entry, " +bias +residual"),
+            concat!($entry, " +residual ·gamma"),
+            concat!($entry, " +bias +residual ·gamma"),
+        ]
+    };
+}
 
 /// A tensor that does not fit the shape a kernel was asked to run with, or a shape the
 /// kernel does not support; says which kernel and what.
@@ -133,6 +176,29 @@ impl KernelVariants for MatmulVariant {
     }
 }
 
+impl MatmulVariant {
+    /// The variant's pipeline labels, one per epilogue of [`FUSIONS`].
+    fn labels(self) -> [&'static str; 8] {
+        match self {
+            MatmulVariant::Registers => fused_labels!("matmul_registers"),
+            MatmulVariant::Tiled => fused_labels!("matmul_tiled"),
+            MatmulVariant::Subgroups => fused_labels!("matmul_subgroups"),
+        }
+    }
+
+    /// The variant's kernel compiled once per epilogue combination.
+    fn compile(self, gpu: &Gpu) -> Result<Shader, GpuError> {
+        let entry = self.entry();
+        let variants: Vec<Variant> = self
+            .labels()
+            .into_iter()
+            .zip(FUSION_CONSTANTS)
+            .map(|(label, constants)| Variant { label, entry, constants })
+            .collect();
+        Shader::with_variants(gpu, self.file(), &variants)
+    }
+}
+
 /// A Linear weight `[N, K]` in the form a variant reads.
 pub enum MatmulWeight {
     /// Row-major storage: what Registers and Tiled read (and Subgroups, through the
@@ -193,10 +259,9 @@ struct MatmulParams {
     rows: u32,
     inner: u32,
     cols: u32,
-    epilogue: u32,
     x_row: u32,
     y_row: u32,
-    _pad: [u32; 2],
+    _pad: [u32; 3],
 }
 
 pub struct Matmul {
@@ -220,7 +285,7 @@ impl Matmul {
     /// refused (`GpuError::Unsupported`) where [`MatmulVariant::runs_on`] says no.
     pub fn with_variant(gpu: &Gpu, variant: MatmulVariant) -> Result<Self, GpuError> {
         Ok(Matmul {
-            shader: Shader::new(gpu, variant.file(), &[variant.entry()])?,
+            shader: variant.compile(gpu)?,
             fallback: OnceLock::new(),
             variant,
             unused: gpu.zeros("matmul unused", 16)?,
@@ -249,15 +314,20 @@ impl Matmul {
         }
         if subgroups && self.fallback.get().is_none() {
             // Set at most once: `&self` may be shared, and a racing compile is only waste.
-            let _ =
-                self.fallback.set(Shader::new(gpu, MatmulVariant::Registers.file(), &["matmul_registers"])?);
+            let _ = self.fallback.set(MatmulVariant::Registers.compile(gpu)?);
         }
         Ok(MatmulWeight::Buffer(gpu.upload(name, data)?))
     }
 
-    /// GFLOP/s of `shape` with a bias (zero inputs; the arithmetic does not depend on
-    /// the values), averaged over `repeats` runs.
-    pub fn benchmark(&self, gpu: &Gpu, shape: MatmulShape, repeats: u32) -> Result<f64, GpuError> {
+    /// GFLOP/s of `shape` with a bias and `epilogue` (zero inputs; the arithmetic does
+    /// not depend on the values), averaged over `repeats` runs.
+    pub fn benchmark(
+        &self,
+        gpu: &Gpu,
+        shape: MatmulShape,
+        epilogue: Epilogue<'_>,
+        repeats: u32,
+    ) -> Result<f64, GpuError> {
         let (m, k, n) = (shape.rows as u64, shape.inner as u64, shape.cols as u64);
         let x = gpu.zeros("bench x", m * k * 4)?;
         let w =
@@ -265,8 +335,7 @@ impl Matmul {
         let b = gpu.zeros("bench bias", n * 4)?;
         let y = gpu.zeros("bench y", m * n * 4)?;
         let run = |pass: &mut wgpu::ComputePass<'_>| {
-            self.encode(gpu, pass, shape, &x, &w, Some(&b), Epilogue::Store, &y)
-                .expect("benchmark shape fits");
+            self.encode(gpu, pass, shape, &x, &w, Some(&b), epilogue, &y).expect("benchmark shape fits");
         };
         let seconds = seconds_per_run(gpu, repeats, run, run)?;
         Ok(shape.flops() / seconds / 1e9)
@@ -375,15 +444,7 @@ impl Matmul {
                 message: format!("tiles {tiles:?} exceed {limit} per dimension"),
             });
         }
-        let p = MatmulParams {
-            rows,
-            inner,
-            cols,
-            epilogue: flags,
-            x_row: offsets.x,
-            y_row: offsets.y,
-            _pad: [0; 2],
-        };
+        let p = MatmulParams { rows, inner, cols, x_row: offsets.x, y_row: offsets.y, _pad: [0; 3] };
         let params = gpu.uniform("matmul", &p);
         let weight_binding = match weight {
             MatmulWeight::Buffer(w) => (2, w.binding()),
@@ -397,7 +458,9 @@ impl Matmul {
             (4, gamma.unwrap_or(&self.unused).binding()),
             (5, y.binding()),
         ];
-        let entry = kernel.entry();
+        let fusion =
+            FUSIONS.iter().position(|f| *f == flags).expect("every epilogue combination is compiled");
+        let entry = kernel.labels()[fusion];
         match kernel {
             MatmulVariant::Registers => {
                 let shader = match self.variant {
@@ -467,11 +530,16 @@ pub(crate) mod tests {
 
         /// The reference `x·Wᵀ + b` (f64 accumulation).
         fn product(&self) -> Vec<f32> {
+            self.product_with(true)
+        }
+
+        /// The reference `x·Wᵀ`, plus `b` where `bias`.
+        fn product_with(&self, bias: bool) -> Vec<f32> {
             let MatmulShape { rows, inner, cols } = self.shape;
             let x = HostTensor::new([rows as usize, inner as usize], self.x.clone());
             let w = HostTensor::new([cols as usize, inner as usize], self.weight.clone());
             let b = HostTensor::new([cols as usize], self.bias.clone());
-            linear(&x, &w, Some(&b)).data
+            linear(&x, &w, bias.then_some(&b)).data
         }
     }
 
@@ -490,12 +558,19 @@ pub(crate) mod tests {
         w
     }
 
-    /// Runs `case` with `epilogue` on `kernel`; `y` starts as the case's residual.
-    fn run_case(kernel: &Matmul, case: &Case, epilogue: &str) -> Vec<f32> {
-        run_with_weight(kernel, case, epilogue, &weight(kernel, case))
+    /// Runs `case` with `epilogue` on `kernel`, with the case's bias where `bias`; `y`
+    /// starts as the case's residual.
+    fn run_case(kernel: &Matmul, case: &Case, bias: bool, epilogue: &str) -> Vec<f32> {
+        run_with_weight(kernel, case, bias, epilogue, &weight(kernel, case))
     }
 
-    fn run_with_weight(kernel: &Matmul, case: &Case, epilogue: &str, w: &MatmulWeight) -> Vec<f32> {
+    fn run_with_weight(
+        kernel: &Matmul,
+        case: &Case,
+        bias: bool,
+        epilogue: &str,
+        w: &MatmulWeight,
+    ) -> Vec<f32> {
         let gpu = test_scenes::gpu();
         let x = gpu.upload("x", &case.x).unwrap();
         let b = gpu.upload("bias", &case.bias).unwrap();
@@ -507,7 +582,8 @@ pub(crate) mod tests {
             "residual" => Epilogue::Residual { gamma: None },
             _ => Epilogue::Residual { gamma: Some(&g) },
         };
-        run(gpu, |pass| kernel.encode(gpu, pass, case.shape, &x, w, Some(&b), epilogue, &y).unwrap());
+        let b = bias.then_some(&b);
+        run(gpu, |pass| kernel.encode(gpu, pass, case.shape, &x, w, b, epilogue, &y).unwrap());
         gpu.read::<f32>(&y).unwrap()
     }
 
@@ -529,22 +605,27 @@ pub(crate) mod tests {
         for kernel in kernels() {
             for (m, k, n) in [(77, 68, 130), (1, 4, 1), (290, 36, 65)] {
                 let case = Case::new(m, k, n);
-                let product = case.product();
-                // f32 accumulation over K terms of |x·w| ≤ 1 against an f64 reference: the
-                // error grows like √K·ulp of the partial sums (≤ K), so 2e-5·√K·max(1, |y|)
-                // covers K = 68 with a wide margin while an index error (O(1)) fails.
-                let tol = 2e-5 * (k as f32).sqrt();
-                let what = |e: &str| format!("{:?} {m}x{k}x{n} {e}", kernel.variant());
-                assert_close(&what("store"), &run_case(&kernel, &case, "store"), &product, tol, tol);
-                let gelu: Vec<f32> = product.iter().map(|v| gelu_erf(*v)).collect();
-                // GELU is 1-Lipschitz up to 1.13, and its approximation adds < 4e-7.
-                assert_close(&what("gelu"), &run_case(&kernel, &case, "gelu"), &gelu, tol, tol);
-                let plain: Vec<f32> = case.residual.iter().zip(&product).map(|(r, v)| r + v).collect();
-                assert_close(&what("residual"), &run_case(&kernel, &case, "residual"), &plain, tol, tol);
-                let n = n as usize;
-                let scaled: Vec<f32> =
-                    (0..plain.len()).map(|i| case.residual[i] + case.gamma[i % n] * product[i]).collect();
-                assert_close(&what("layer scale"), &run_case(&kernel, &case, "gamma"), &scaled, tol, tol);
+                // Each (bias, epilogue) pair is a pipeline of its own.
+                for bias in [true, false] {
+                    let product = case.product_with(bias);
+                    // f32 accumulation over K terms of |x·w| ≤ 1 against an f64 reference:
+                    // the error grows like √K·ulp of the partial sums (≤ K), so
+                    // 2e-5·√K·max(1, |y|) covers K = 68 with a wide margin while an index
+                    // error (O(1)) fails.
+                    let tol = 2e-5 * (k as f32).sqrt();
+                    let what = |e: &str| format!("{:?} {m}x{k}x{n} bias {bias} {e}", kernel.variant());
+                    let got = |e: &str| run_case(&kernel, &case, bias, e);
+                    assert_close(&what("store"), &got("store"), &product, tol, tol);
+                    let gelu: Vec<f32> = product.iter().map(|v| gelu_erf(*v)).collect();
+                    // GELU is 1-Lipschitz up to 1.13, and its approximation adds < 4e-7.
+                    assert_close(&what("gelu"), &got("gelu"), &gelu, tol, tol);
+                    let plain: Vec<f32> = case.residual.iter().zip(&product).map(|(r, v)| r + v).collect();
+                    assert_close(&what("residual"), &got("residual"), &plain, tol, tol);
+                    let n = n as usize;
+                    let scaled: Vec<f32> =
+                        (0..plain.len()).map(|i| case.residual[i] + case.gamma[i % n] * product[i]).collect();
+                    assert_close(&what("layer scale"), &got("gamma"), &scaled, tol, tol);
+                }
             }
         }
     }
@@ -598,7 +679,7 @@ pub(crate) mod tests {
         let w = kernel.upload_weight(gpu, "tall weight", &case.weight, cols, inner).unwrap();
         assert!(matches!(w, MatmulWeight::Buffer(_)), "{cols} rows cannot be texels");
         let tol = 2e-5 * 4f32.sqrt();
-        let got = run_with_weight(&kernel, &case, "store", &w);
+        let got = run_with_weight(&kernel, &case, true, "store", &w);
         assert_close("Subgroups on storage weights", &got, &case.product(), tol, tol);
     }
 
