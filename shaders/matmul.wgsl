@@ -170,11 +170,23 @@ fn store_quad(row: u32, col: u32, acc: mat4x4<f32>, terms: ColumnTerms) {
     }
 }
 
-fn store_strip(row: u32, col: u32, acc: Strip) {
-    store_quad(row, col, acc.q0, column_terms(col));
-    store_quad(row, col + 4u, acc.q1, column_terms(col + 4u));
-    store_quad(row, col + 8u, acc.q2, column_terms(col + 8u));
-    store_quad(row, col + 12u, acc.q3, column_terms(col + 12u));
+// The column terms of a strip's 16 columns from `col`, one quad each.
+struct StripTerms {
+    t0: ColumnTerms,
+    t1: ColumnTerms,
+    t2: ColumnTerms,
+    t3: ColumnTerms,
+}
+
+fn strip_terms(col: u32) -> StripTerms {
+    return StripTerms(column_terms(col), column_terms(col + 4u), column_terms(col + 8u), column_terms(col + 12u));
+}
+
+fn store_strip(row: u32, col: u32, acc: Strip, terms: StripTerms) {
+    store_quad(row, col, acc.q0, terms.t0);
+    store_quad(row, col + 4u, acc.q1, terms.t1);
+    store_quad(row, col + 8u, acc.q2, terms.t2);
+    store_quad(row, col + 12u, acc.q3, terms.t3);
 }
 
 const BLOCK_ROWS: u32 = 32u;
@@ -214,14 +226,16 @@ fn matmul_registers(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
         s6 = strip_step(s6, x_quad(x6, k), wk);
         s7 = strip_step(s7, x_quad(x7, k), wk);
     }
-    store_strip(row, col, s0);
-    store_strip(row + 4u, col, s1);
-    store_strip(row + 8u, col, s2);
-    store_strip(row + 12u, col, s3);
-    store_strip(row + 16u, col, s4);
-    store_strip(row + 20u, col, s5);
-    store_strip(row + 24u, col, s6);
-    store_strip(row + 28u, col, s7);
+    // Every strip has the same 16 columns: their terms are loaded once.
+    let terms = strip_terms(col);
+    store_strip(row, col, s0, terms);
+    store_strip(row + 4u, col, s1, terms);
+    store_strip(row + 8u, col, s2, terms);
+    store_strip(row + 12u, col, s3, terms);
+    store_strip(row + 16u, col, s4, terms);
+    store_strip(row + 20u, col, s5, terms);
+    store_strip(row + 24u, col, s6, terms);
+    store_strip(row + 28u, col, s7, terms);
 }
 
 // ---- matmul_tiled ----------------------------------------------------------------------

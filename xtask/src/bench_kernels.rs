@@ -45,11 +45,13 @@ fn measure(gpu: &Gpu, views: u32, global_tokens: u32, repeats: u32, both: bool) 
         let matmul = Matmul::with_variant(gpu, variant)?;
         let gamma = gpu.zeros("bench gamma", 4 * MLP as u64)?;
         let residual = Epilogue::Residual { gamma: Some(&gamma) };
-        // A ViT-B block's Linear layers with the epilogues the forward fuses into them,
-        // per view and, where the tensors fit one binding, for all views' tokens at once
-        // (the MLP's 3072-wide activations of 12512 tokens exceed 128 MiB on lavapipe).
+        // A ViT-B block's Linear layers as the forward runs them (q, k and v as three
+        // products: attention reads them as three tensors) with the epilogues it fuses
+        // into them, per view and, where the tensors fit one binding, for all views'
+        // tokens at once (the MLP's 3072-wide activations of 12512 tokens exceed 128 MiB
+        // on lavapipe).
         let layers = [
-            ("qkv", DIM, 3 * DIM, Epilogue::Store),
+            ("q, k, v (each)", DIM, DIM, Epilogue::Store),
             ("proj", DIM, DIM, residual),
             ("fc1", DIM, MLP, Epilogue::Gelu),
             ("fc2", MLP, DIM, residual),

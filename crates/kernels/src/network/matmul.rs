@@ -48,19 +48,20 @@ const FUSIONS: [u32; 8] = [
     EPILOGUE_BIAS | EPILOGUE_RESIDUAL | EPILOGUE_GAMMA,
 ];
 
-/// `EPILOGUE` for each of [`FUSIONS`] (pipeline constants are static slices).
-const FUSION_CONSTANTS: [&[(&str, f64)]; 8] = [
-    &[("EPILOGUE", 0.0)],
-    &[("EPILOGUE", 1.0)],
-    &[("EPILOGUE", 2.0)],
-    &[("EPILOGUE", 3.0)],
-    &[("EPILOGUE", 4.0)],
-    &[("EPILOGUE", 5.0)],
-    &[("EPILOGUE", 12.0)],
-    &[("EPILOGUE", 13.0)],
-];
+/// The pipeline constants of each of [`FUSIONS`]: `EPILOGUE` set to its bits (a static,
+/// since pipeline constants are borrowed for the program's life).
+static FUSION_CONSTANTS: [[(&str, f64); 1]; 8] = {
+    let mut constants = [[("EPILOGUE", 0.0)]; 8];
+    let mut i = 0;
+    while i < FUSIONS.len() {
+        constants[i][0].1 = FUSIONS[i] as f64;
+        i += 1;
+    }
+    constants
+};
 
-/// Pipeline labels of `entry` for each of [`FUSIONS`]: the kernel profile names them.
+/// Pipeline labels of `entry` for each of [`FUSIONS`], in its order (a test checks that
+/// each names its bits): the kernel profile shows them.
 macro_rules! fused_labels {
     ($entry:literal) => {
         [
@@ -192,7 +193,7 @@ impl MatmulVariant {
         let variants: Vec<Variant> = self
             .labels()
             .into_iter()
-            .zip(FUSION_CONSTANTS)
+            .zip(&FUSION_CONSTANTS)
             .map(|(label, constants)| Variant { label, entry, constants })
             .collect();
         Shader::with_variants(gpu, self.file(), &variants)
@@ -593,6 +594,27 @@ pub(crate) mod tests {
         let runs = MatmulVariant::running(gpu);
         eprintln!("matmul variants tested on {}: {runs:?}", gpu.report.name);
         runs.into_iter().map(|v| Matmul::with_variant(gpu, v).unwrap()).collect()
+    }
+
+    /// Each pipeline's label names the epilogue its constants compile: the profile's
+    /// rows are read by these names.
+    #[test]
+    fn fusion_labels_name_their_epilogue_bits() {
+        let named = [
+            (EPILOGUE_BIAS, "+bias"),
+            (EPILOGUE_GELU, "+gelu"),
+            (EPILOGUE_RESIDUAL, "+residual"),
+            (EPILOGUE_GAMMA, "·gamma"),
+        ];
+        for variant in MatmulVariant::ALL {
+            for (i, label) in variant.labels().into_iter().enumerate() {
+                assert!(label.starts_with(variant.entry()), "{label}");
+                assert_eq!(FUSION_CONSTANTS[i][0].1, FUSIONS[i] as f64, "{label}");
+                for (bit, name) in named {
+                    assert_eq!(label.contains(name), FUSIONS[i] & bit != 0, "{label}: {name}");
+                }
+            }
+        }
     }
 
     /// Sizes that cross every block, tile and workgroup edge of every variant (M = 77 is
