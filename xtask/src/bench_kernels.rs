@@ -29,19 +29,31 @@ pub fn run(args: &[String]) -> Result<(), String> {
     let repeats = number("--repeats", "3")?;
     let global_tokens = number("--global-tokens", &(views * VIEW_TOKENS).to_string())?;
     let both = args.iter().any(|a| a == "--both-variants");
+    let only = flag(args, "--only")?;
+    if !matches!(only, None | Some("matmul") | Some("attention")) {
+        return Err(format!("--only: {} is not matmul or attention", only.unwrap_or_default()));
+    }
     let gpu = Gpu::new().map_err(|e| e.to_string())?;
     println!("adapter: {}", gpu.report);
-    measure(&gpu, views, global_tokens, repeats, both).map_err(|e| e.to_string())
+    measure(&gpu, views, global_tokens, repeats, both, only).map_err(|e| e.to_string())
 }
 
-fn measure(gpu: &Gpu, views: u32, global_tokens: u32, repeats: u32, both: bool) -> Result<(), GpuError> {
+fn measure(
+    gpu: &Gpu,
+    views: u32,
+    global_tokens: u32,
+    repeats: u32,
+    both: bool,
+    only: Option<&str>,
+) -> Result<(), GpuError> {
     let peak = Elementwise::new(gpu)?.fma_peak(gpu, 1 << 16, repeats)?;
     println!("fma peak: {peak:.1} GFLOP/s");
 
     let native = MatmulVariant::for_gpu(gpu);
     let others = MatmulVariant::running(gpu).into_iter().filter(|v| both && *v != native);
+    let matmuls = std::iter::once(native).chain(others).filter(|_| only != Some("attention"));
     let all_rows = views * VIEW_TOKENS;
-    for variant in std::iter::once(native).chain(others) {
+    for variant in matmuls {
         let matmul = Matmul::with_variant(gpu, variant)?;
         let gamma = gpu.zeros("bench gamma", 4 * MLP as u64)?;
         let residual = Epilogue::Residual { gamma: Some(&gamma) };
@@ -75,7 +87,7 @@ fn measure(gpu: &Gpu, views: u32, global_tokens: u32, repeats: u32, both: bool) 
 
     let native = AttentionVariant::for_gpu(gpu);
     let others = AttentionVariant::running(gpu).into_iter().filter(|v| both && *v != native);
-    for variant in std::iter::once(native).chain(others) {
+    for variant in std::iter::once(native).chain(others).filter(|_| only != Some("matmul")) {
         let attention = Attention::with_variant(gpu, HEAD_DIM, variant)?;
         let frame = AttentionShape { batches: views, tokens: VIEW_TOKENS, heads: HEADS };
         let gflops = attention.benchmark(gpu, frame, repeats)?;

@@ -14,7 +14,7 @@ tasks:
         global cost volume vs sequence-to-one volumes (default 8 views, 476x644, T = 128)
   bench-spatial [--views N] [--both-variants]
         the network's convolution and pooling kernels at base-config shapes (GFLOP/s)
-  bench-kernels [--views N] [--global-tokens N] [--repeats N] [--both-variants]
+  bench-kernels [--views N] [--global-tokens N] [--repeats N] [--both-variants] [--only matmul|attention]
         matmul and fused attention at ViT-B shapes next to the adapter's FMA peak (GFLOP/s)
   bench-network [--config base|tiny] [--size HxW] [--views 2,4,8,16] [--kernel-profile]
         the network forward with random weights: a table of seconds, GFLOP/s and peak

@@ -24,8 +24,8 @@ pub struct StageTiming {
 /// waits after each stage so its wall time can be attributed (benchmarks, reports);
 /// otherwise the stages run back to back. While it is the only one open, dropped
 /// scratch tensors ([`Gpu::scratch`]) of its thread keep their buffers for the next ones
-/// of the same size (a model's repeated blocks), until a request of another size or the
-/// schedule's drop frees them.
+/// of the same size (a model's repeated blocks), until a new allocation needs their
+/// room under the peak or the schedule's drop frees them.
 pub struct Schedule<'g> {
     gpu: &'g Gpu,
     timed: bool,
@@ -140,6 +140,32 @@ mod tests {
             }
         }
         assert_eq!(held(), 0);
+    }
+
+    /// A new allocation frees kept buffers oldest first, and only until it fits under
+    /// the peak: the others stay kept for their sizes, and the peak never rises.
+    #[test]
+    fn a_new_buffer_frees_only_the_oldest_kept_ones_it_needs_room_for() {
+        let gpu = Gpu::new().expect("a GPU adapter (install mesa-vulkan-drivers for lavapipe)");
+        gpu.reset_peak_memory();
+        let base = gpu.memory().current;
+        let held = || gpu.memory().current - base;
+        let _schedule = Schedule::new(&gpu, false);
+        let (a, b) = (gpu.scratch("a", 400).unwrap(), gpu.scratch("b", 800).unwrap());
+        let kept_b = b.buffer.clone();
+        drop(a);
+        drop(b);
+        assert_eq!(held(), 1200, "both kept");
+        let c = gpu.scratch("c", 200).unwrap();
+        assert_eq!(held(), 1000, "a, kept first, freed to make room; b still kept");
+        let d = gpu.scratch("d", 800).unwrap();
+        assert!(d.buffer == kept_b, "b's buffer serves the next request of its size");
+        assert_eq!(held(), 1000);
+        drop((c, d));
+        let e = gpu.scratch("e", 1100).unwrap();
+        assert_eq!(held(), 1100, "a request larger than the room frees everything kept");
+        assert_eq!(gpu.memory().peak - base, 1200, "keeping never raised the peak");
+        drop(e);
     }
 
     #[test]

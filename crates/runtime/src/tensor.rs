@@ -24,17 +24,62 @@ pub(crate) struct MemoryTracker {
 struct Scratch {
     open: usize,
     owner: Option<ThreadId>,
-    free: HashMap<u64, Vec<wgpu::Buffer>>,
+    /// Kept buffers by size, each with the order in which it was kept; no empty lists.
+    free: HashMap<u64, Vec<(u64, wgpu::Buffer)>>,
+    sequence: u64,
 }
 
 impl Scratch {
     fn keeping(&self) -> bool {
         self.open == 1 && self.owner == Some(std::thread::current().id())
     }
+
+    fn keep(&mut self, buffer: wgpu::Buffer, bytes: u64) {
+        self.sequence += 1;
+        self.free.entry(bytes).or_default().push((self.sequence, buffer));
+    }
+
+    /// The most recently kept buffer of `bytes`, if any.
+    fn take(&mut self, bytes: u64) -> Option<wgpu::Buffer> {
+        let kept = self.free.get_mut(&bytes)?;
+        let (_, buffer) = kept.pop()?;
+        if kept.is_empty() {
+            self.free.remove(&bytes);
+        }
+        Some(buffer)
+    }
+
+    /// Frees the buffer kept longest ago and returns its size; None when none is kept.
+    /// Each size's list is in the order kept, so its first buffer is its oldest.
+    fn evict_oldest(&mut self) -> Option<u64> {
+        let bytes = self.free.iter().min_by_key(|(_, kept)| kept[0].0).map(|(bytes, _)| *bytes)?;
+        let kept = self.free.get_mut(&bytes).expect("a kept size");
+        kept.remove(0);
+        if kept.is_empty() {
+            self.free.remove(&bytes);
+        }
+        Some(bytes)
+    }
 }
 
 impl MemoryTracker {
+    /// Counts a new allocation of `bytes`, first freeing kept scratch buffers, oldest
+    /// first, until it fits under the peak so far. The total held (kept buffers count)
+    /// then grows only once nothing is kept, to the live tensors and the new one, as
+    /// freeing every kept buffer at once would give there: keeping never raises the
+    /// peak, and buffers of other sizes stay kept where there is room, for the next
+    /// requests of their sizes (freeing all of them at every miss made the DPT head
+    /// allocate, and wgpu zero, each view's buffers afresh).
     fn allocate(&self, bytes: u64) {
+        {
+            let mut scratch = self.scratch();
+            while self.current.load(Ordering::Relaxed) + bytes > self.peak.load(Ordering::Relaxed) {
+                match scratch.evict_oldest() {
+                    Some(freed) => self.release(freed),
+                    None => break,
+                }
+            }
+        }
         let now = self.current.fetch_add(bytes, Ordering::Relaxed) + bytes;
         self.peak.fetch_max(now, Ordering::Relaxed);
     }
@@ -47,28 +92,21 @@ impl MemoryTracker {
         self.scratch.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    /// A kept buffer of `bytes` (its bytes stay counted); or none, and then every kept
-    /// buffer is freed first, so that keeping never raises the peak above what freeing
-    /// at once would give.
+    /// The most recently kept buffer of `bytes` (its bytes stay counted), on the thread
+    /// of the one open schedule; else none, and the caller allocates.
     fn reuse(&self, bytes: u64) -> Option<wgpu::Buffer> {
-        let reused = {
-            let mut scratch = self.scratch();
-            match scratch.keeping() {
-                true => scratch.free.get_mut(&bytes).and_then(Vec::pop),
-                false => None,
-            }
-        };
-        if reused.is_none() {
-            self.release_scratch();
+        let mut scratch = self.scratch();
+        match scratch.keeping() {
+            true => scratch.take(bytes),
+            false => None,
         }
-        reused
     }
 
     /// Keeps a dropped scratch buffer where reuse is safe; releases it otherwise.
     fn recycle(&self, buffer: &wgpu::Buffer, bytes: u64) {
         let mut scratch = self.scratch();
         if scratch.keeping() {
-            scratch.free.entry(bytes).or_default().push(buffer.clone());
+            scratch.keep(buffer.clone(), bytes);
         } else {
             drop(scratch);
             self.release(bytes);
@@ -222,11 +260,11 @@ impl Gpu {
     /// A storage tensor of `bytes` (rounded up to 4; at least 4) whose contents are
     /// unspecified: for the output of a kernel that writes all of it. On the thread of
     /// the one open [`crate::Schedule`] it takes the buffer of a dropped scratch tensor
-    /// of the same size where there is one; where there is none, the kept buffers are
-    /// freed before a new one is made. A fresh buffer costs wgpu's zeroing and the
-    /// driver's page faults, outside any dispatch: 7% of an 8-view network forward on
-    /// lavapipe when every output was fresh (`cargo xtask bench-network
-    /// --kernel-profile`, time outside dispatches).
+    /// of the same size where there is one; where there is none, a new one is made, and
+    /// kept buffers are freed, oldest first, as far as the peak needs. A fresh buffer
+    /// costs wgpu's zeroing and the driver's page faults, outside any dispatch: 7% of an
+    /// 8-view network forward on lavapipe when every output was fresh (`cargo xtask
+    /// bench-network --kernel-profile`, time outside dispatches).
     pub fn scratch(&self, name: &str, bytes: u64) -> Result<Tensor, GpuError> {
         let bytes = self.storage_size(name, bytes)?;
         let buffer = match self.memory.reuse(bytes) {

@@ -655,8 +655,25 @@ impl Block {
     ) -> Result<Tokens, EngineError> {
         let s = x.shape;
         let out = Tokens::output(gpu, "block out", s.batch, s.tokens, s.channels)?;
+        self.forward_into(gpu, k, pass, x, &out, groups, rope)?;
+        Ok(out)
+    }
+
+    /// [`Block::forward`] into `out`, a tensor of `x`'s shape.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_into(
+        &self,
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        x: &Tokens,
+        out: &Tokens,
+        groups: u32,
+        rope: Option<(u32, u32)>,
+    ) -> Result<(), EngineError> {
+        let s = x.shape;
         k.layout.copy(gpu, pass, &x.tensor, 0, &out.tensor, 0, s.count() as u32);
-        let h = self.norm1.forward(gpu, k, pass, &out)?;
+        let h = self.norm1.forward(gpu, k, pass, out)?;
         let [q, key, value] = self.attn.qkv_normed(gpu, k, pass, &h, rope)?;
         let attended = Tokens::output(gpu, "attention out", s.batch, s.tokens, s.channels)?;
         let rows = s.batch * s.tokens;
@@ -667,8 +684,7 @@ impl Block {
         let residual = Epilogue::Residual { gamma: Some(&self.ls1) };
         let whole = RowOffsets::default();
         self.attn.proj.encode(gpu, k, pass, rows, whole, &attended.tensor, residual, &out.tensor)?;
-        self.mlp_residual(gpu, k, pass, &out)?;
-        Ok(out)
+        self.mlp_residual(gpu, k, pass, out)
     }
 }
 
@@ -802,7 +818,8 @@ impl Trunk {
         })
     }
 
-    /// One step on `x` (the cost tokens, or the previous step's global output).
+    /// One step on `x` (the cost tokens, or the previous step's global output) into
+    /// `out`'s two tensors, each of `x`'s shape.
     pub fn step(
         &self,
         gpu: &Gpu,
@@ -810,11 +827,11 @@ impl Trunk {
         pass: &mut Pass<'_>,
         x: &Tokens,
         grid: (u32, u32),
-    ) -> Result<Step, EngineError> {
-        let frame = self.frame.forward(gpu, k, pass, x, x.shape.batch, Some(grid))?;
+        out: &Step,
+    ) -> Result<(), EngineError> {
+        self.frame.forward_into(gpu, k, pass, x, &out.frame, x.shape.batch, Some(grid))?;
         // The global block sees all V·N tokens as one sequence: same memory.
-        let global = self.global.forward(gpu, k, pass, &frame, 1, None)?;
-        Ok(Step { frame, global })
+        self.global.forward_into(gpu, k, pass, &out.frame, &out.global, 1, None)
     }
 }
 
@@ -1568,12 +1585,20 @@ impl NetworkGpu {
         let gpu = schedule.gpu();
         let k = &self.kernels;
         let grid = self.grid(inputs);
-        let mut steps: Vec<Step> = Vec::with_capacity(self.trunk.steps);
-        for _ in 0..self.trunk.steps {
-            let x = steps.last().map_or(tokens, |s| &s.global);
-            let step =
-                schedule.stage("trunk", |pass| self.trunk.step(gpu, k, pass, x, grid).map_err(gpu_error))?;
-            steps.push(step);
+        // Every step's outputs stay live until the head, so they are made before the
+        // first step. Made step by step, each pushed the live set past the peak while
+        // the blocks' intermediates were kept, and the scratch pool, which frees what
+        // it keeps rather than raise the peak, gave up the MLP's buffers for them: every
+        // block allocated (and wgpu zeroed) its MLP buffers afresh.
+        let s = tokens.shape;
+        let output = |name| Tokens::output(gpu, name, s.batch, s.tokens, s.channels);
+        let steps = (0..self.trunk.steps)
+            .map(|_| Ok(Step { frame: output("trunk frame out")?, global: output("trunk global out")? }))
+            .collect::<Result<Vec<Step>, GpuError>>()?;
+        for (i, step) in steps.iter().enumerate() {
+            let x = if i == 0 { tokens } else { &steps[i - 1].global };
+            schedule
+                .stage("trunk", |pass| self.trunk.step(gpu, k, pass, x, grid, step).map_err(gpu_error))?;
         }
         Ok(steps)
     }
