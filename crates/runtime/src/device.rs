@@ -241,9 +241,8 @@ impl Gpu {
 
     fn check_lost(&self) -> Result<(), GpuError> {
         // wgpu reports a destroyed device only from a poll (its lost callback runs from
-        // device maintenance once the queue is idle), and some calls into such a device
-        // panic (`create_buffer_init` on its invalid buffer); so poll before looking. It
-        // returns at once, and any error it has is the next `wait`'s to report.
+        // device maintenance once the queue is idle); so poll before looking. It returns
+        // at once, and any error it has is the next `wait`'s to report.
         let _ = self.device.poll(wgpu::PollType::Poll);
         match self.lost.lock().unwrap_or_else(|p| p.into_inner()).clone() {
             Some(m) => Err(GpuError::DeviceLost(m)),

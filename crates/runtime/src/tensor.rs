@@ -285,14 +285,32 @@ impl Gpu {
             return self.zeros(name, 4);
         }
         self.check_size(name, bytes.len() as u64)?;
-        let buffer = self.checked(name, || {
-            self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some(name),
-                contents: bytes,
-                usage: STORAGE,
-            })
-        })?;
+        let buffer = self.checked(name, || self.buffer_holding(name, bytes, STORAGE))?;
         Ok(self.track(name, buffer, bytes.len() as u64))
+    }
+
+    /// A buffer of `usage` holding `bytes` (padded with zeros to a multiple of 4),
+    /// written through the queue rather than mapped at creation: wgpu's
+    /// `create_buffer_init` panics where the device is lost between making the buffer
+    /// and mapping it (a device destroyed mid-run), while a queue write into the invalid
+    /// buffer is an error that the error scopes and the lost-device check report.
+    fn buffer_holding(&self, name: &str, bytes: &[u8], usage: wgpu::BufferUsages) -> wgpu::Buffer {
+        let size = (bytes.len() as u64).div_ceil(wgpu::COPY_BUFFER_ALIGNMENT) * wgpu::COPY_BUFFER_ALIGNMENT;
+        let buffer = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(name),
+            size,
+            usage: usage | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        match size == bytes.len() as u64 {
+            true => self.queue.write_buffer(&buffer, 0, bytes),
+            false => {
+                let mut padded = bytes.to_vec();
+                padded.resize(size as usize, 0);
+                self.queue.write_buffer(&buffer, 0, &padded);
+            }
+        }
+        buffer
     }
 
     /// Whether a texture of `width` x `height` texels can be made on this device.
@@ -382,11 +400,7 @@ impl Gpu {
 
     /// A uniform buffer holding `value` (not counted: a few bytes each).
     pub fn uniform<T: bytemuck::Pod>(&self, name: &str, value: &T) -> wgpu::Buffer {
-        self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some(name),
-            contents: bytemuck::bytes_of(value),
-            usage: wgpu::BufferUsages::UNIFORM,
-        })
+        self.buffer_holding(name, bytemuck::bytes_of(value), wgpu::BufferUsages::UNIFORM)
     }
 
     /// Copies a tensor back to the host (waits for all submitted work).
