@@ -49,11 +49,11 @@ fn measure(
     let peak = Elementwise::new(gpu)?.fma_peak(gpu, 1 << 16, repeats)?;
     println!("fma peak: {peak:.1} GFLOP/s");
 
+    let wants = |family: &str| only.is_none_or(|o| o == family);
     let native = MatmulVariant::for_gpu(gpu);
     let others = MatmulVariant::running(gpu).into_iter().filter(|v| both && *v != native);
-    let matmuls = std::iter::once(native).chain(others).filter(|_| only != Some("attention"));
     let all_rows = views * VIEW_TOKENS;
-    for variant in matmuls {
+    for variant in std::iter::once(native).chain(others).filter(|_| wants("matmul")) {
         let matmul = Matmul::with_variant(gpu, variant)?;
         let gamma = gpu.zeros("bench gamma", 4 * MLP as u64)?;
         let residual = Epilogue::Residual { gamma: Some(&gamma) };
@@ -87,7 +87,7 @@ fn measure(
 
     let native = AttentionVariant::for_gpu(gpu);
     let others = AttentionVariant::running(gpu).into_iter().filter(|v| both && *v != native);
-    for variant in std::iter::once(native).chain(others).filter(|_| only != Some("matmul")) {
+    for variant in std::iter::once(native).chain(others).filter(|_| wants("attention")) {
         let attention = Attention::with_variant(gpu, HEAD_DIM, variant)?;
         let frame = AttentionShape { batches: views, tokens: VIEW_TOKENS, heads: HEADS };
         let gflops = attention.benchmark(gpu, frame, repeats)?;

@@ -68,8 +68,8 @@ impl MemoryTracker {
     /// then grows only once nothing is kept, to the live tensors and the new one, as
     /// freeing every kept buffer at once would give there: keeping never raises the
     /// peak, and buffers of other sizes stay kept where there is room, for the next
-    /// requests of their sizes (freeing all of them at every miss made the DPT head
-    /// allocate, and wgpu zero, each view's buffers afresh).
+    /// requests of their sizes (freeing all of them at every miss also gave up buffers
+    /// that later requests then allocated, and wgpu zeroed, afresh).
     fn allocate(&self, bytes: u64) {
         {
             let mut scratch = self.scratch();
