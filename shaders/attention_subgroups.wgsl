@@ -16,8 +16,9 @@
 // than 16 (and than 24, which pads a 1564-token frame to 9 blocks of 192), 12 slower.
 // A 160-query subgroup block wastes 2% of a frame, 16's 128 wasted 6%.
 // Bodies small enough for the L1 instruction cache (8 queries per lane, 1 or 2 keys per
-// step, each lane loading an eighth of every key) measured no faster, and texel K/V only
-// ~4% faster before the copies they need (ARCHITECTURE.md, the llvmpipe facts).
+// step, each lane loading an eighth of every key) measured no faster. Texel K/V made the
+// 2-key one 12% faster, which only brought it level with this kernel, and that is before
+// the copies of K and V it needs (ARCHITECTURE.md, the llvmpipe facts).
 //
 // Bindings: those of attention.wgsl. Dispatch: one subgroup per (sequence, head, 8 query
 // blocks), folded 1D over whole workgroups:
