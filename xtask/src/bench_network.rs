@@ -23,6 +23,10 @@ struct Run {
     stages: Vec<(String, f64)>,
     flops: Vec<(&'static str, f64)>,
     peak: u64,
+    /// The fma peak (GFLOP/s) measured just before and just after this forward: on a
+    /// shared host the CPUs' speed drifts over a forward of minutes, so the ratio to the
+    /// peak is given against both ends.
+    fma_peak: [f64; 2],
 }
 
 impl Run {
@@ -52,9 +56,11 @@ pub fn run(args: &[String]) -> Result<(), String> {
     let kernel_profile = args.iter().any(|a| a == "--kernel-profile");
     let gpu = Gpu::new().map_err(|e| e.to_string())?;
     println!("adapter: {}", gpu.report);
-    // The adapter's own ceiling, measured in this process (the CPUs may be shared).
-    let peak =
-        Elementwise::new(&gpu).and_then(|e| e.fma_peak(&gpu, 1 << 16, 3)).map_err(|e| e.to_string())?;
+    // The adapter's own ceiling, measured in this process (the CPUs may be shared), and
+    // again after every forward.
+    let elementwise = Elementwise::new(&gpu).map_err(|e| e.to_string())?;
+    let fma_peak = || elementwise.fma_peak(&gpu, 1 << 16, 3).map_err(|e| e.to_string());
+    let mut peak = fma_peak()?;
     println!("fma peak: {peak:.1} GFLOP/s");
     let model = Model::from_tensors(config.clone(), init_weights(&config, 1)).map_err(|e| e.to_string())?;
     let network = NetworkGpu::new(&gpu, &model).map_err(|e| e.to_string())?;
@@ -86,6 +92,7 @@ pub fn run(args: &[String]) -> Result<(), String> {
             stages: stage_totals(&maps.stages),
             flops: flops(&config, v, height as usize, width as usize),
             peak: gpu.memory().peak,
+            fma_peak: [peak, 0.0],
         };
         drop(maps);
         println!(
@@ -96,9 +103,15 @@ pub fn run(args: &[String]) -> Result<(), String> {
         if kernel_profile {
             print_kernel_profile(&gpu, run.total);
         }
+        peak = fma_peak()?;
+        if kernel_profile {
+            // Drop the peak kernel's own dispatches from the next forward's profile.
+            gpu.take_kernel_profile();
+        }
+        let run = Run { fma_peak: [run.fma_peak[0], peak], ..run };
         runs.push(run);
         // After every run, so that a long series stopped early still leaves its table.
-        print_tables(&runs, weights, peak);
+        print_tables(&runs, weights);
     }
     Ok(())
 }
@@ -123,7 +136,7 @@ fn print_kernel_profile(gpu: &Gpu, total: f64) {
 /// Seconds and GFLOP/s per stage (GFLOP by the architecture's count; stages without
 /// arithmetic to speak of show only seconds), peak memory, and the memory above the
 /// resident weights per view: constant across rows when memory grows linearly.
-fn print_tables(runs: &[Run], weights: u64, fma_peak: f64) {
+fn print_tables(runs: &[Run], weights: u64) {
     let Some(first) = runs.first() else { return };
     let names: Vec<&str> = first.stages.iter().map(|(n, _)| n.as_str()).collect();
     let header = |unit: &str| {
@@ -146,16 +159,24 @@ fn print_tables(runs: &[Run], weights: u64, fma_peak: f64) {
             above / r.views as f64
         );
     }
-    println!("\nGFLOP/s per stage (fma peak {fma_peak:.1} GFLOP/s)");
-    println!("{}", header("GFLOP/s"));
+    println!(
+        "\nGFLOP/s per stage; the fma peak before and after each forward, and the total's share of each"
+    );
+    println!("{}  {:>14} {:>14}", header("GFLOP/s"), "peak before", "peak after");
     for r in runs {
         let rate = |n: &str| match (r.work(n), r.stage(n)) {
             (Some(f), Some(s)) => format!(" {:>12.1}", f / 1e9 / s),
             _ => format!(" {:>12}", "-"),
         };
         let stages: String = names.iter().map(|n| rate(n)).collect();
-        let all: f64 = r.flops.iter().map(|(_, f)| f).sum();
-        println!("{:>5} {:>9.1}{stages}", r.views, all / 1e9 / r.total);
+        let all = r.flops.iter().map(|(_, f)| f).sum::<f64>() / 1e9 / r.total;
+        let [before, after] = r.fma_peak;
+        println!(
+            "{:>5} {all:>9.1}{stages}  {before:>6.1} ({:>4.1}%) {after:>6.1} ({:>4.1}%)",
+            r.views,
+            100.0 * all / before,
+            100.0 * all / after
+        );
     }
     println!(
         "\npeak MiB includes {:.0} MiB of resident weights; MiB/view is the rest divided by the views",

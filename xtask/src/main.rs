@@ -19,6 +19,7 @@ tasks:
   bench-network [--config base|tiny] [--size HxW] [--views 2,4,8,16] [--kernel-profile]
         the network forward with random weights: a table of seconds, GFLOP/s and peak
         memory per stage and per view for each view count, next to the FMA peak
+        measured before and after each forward
   init-weights --config tiny|base --seed N --out FILE
         deterministic random S2S-MVS weights (safetensors, MODEL.md §6)
   check-ply FILE
