@@ -20,7 +20,7 @@
 // takes columns 8l … 8l + 7 of the block), blocks folded 1D over whole workgroups:
 // ceil(ceil(M/64)·ceil(N/64)·8 / 64) workgroups of 64. The host picks this variant only
 // where the device has subgroups of exactly 8 lanes, consecutive in the workgroup.
-// A 16-lane version (lavapipe at 512 bits) measured ~10% slower (ARCHITECTURE.md).
+// A 16-lane version (lavapipe at 512 bits) measured 8–16% slower (ARCHITECTURE.md).
 
 const SUBGROUP_LANES: u32 = 8u;
 const SUBGROUP_ROWS: u32 = 64u;
