@@ -86,30 +86,31 @@ pub fn run(args: &[String]) -> Result<(), String> {
         let start = std::time::Instant::now();
         let maps =
             network.forward(&gpu, &images, &cameras, &range, true).map_err(|e| format!("{v} views: {e}"))?;
-        let run = Run {
-            views: v,
-            total: start.elapsed().as_secs_f64(),
-            stages: stage_totals(&maps.stages),
-            flops: flops(&config, v, height as usize, width as usize),
-            peak: gpu.memory().peak,
-            fma_peak: [peak, 0.0],
-        };
+        let total = start.elapsed().as_secs_f64();
+        let stages = stage_totals(&maps.stages);
+        let memory_peak = gpu.memory().peak;
         drop(maps);
         println!(
-            "{v} views at {height}x{width}: {:.2} s, peak GPU memory {:.0} MiB",
-            run.total,
-            run.peak as f64 / MIB
+            "{v} views at {height}x{width}: {total:.2} s, peak GPU memory {:.0} MiB",
+            memory_peak as f64 / MIB
         );
         if kernel_profile {
-            print_kernel_profile(&gpu, run.total);
+            print_kernel_profile(&gpu, total);
         }
+        let before = peak;
         peak = fma_peak()?;
         if kernel_profile {
             // Drop the peak kernel's own dispatches from the next forward's profile.
             gpu.take_kernel_profile();
         }
-        let run = Run { fma_peak: [run.fma_peak[0], peak], ..run };
-        runs.push(run);
+        runs.push(Run {
+            views: v,
+            total,
+            stages,
+            flops: flops(&config, v, height as usize, width as usize),
+            peak: memory_peak,
+            fma_peak: [before, peak],
+        });
         // After every run, so that a long series stopped early still leaves its table.
         print_tables(&runs, weights);
     }

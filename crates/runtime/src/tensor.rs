@@ -5,10 +5,9 @@ use std::sync::{Arc, Mutex};
 use std::thread::ThreadId;
 use wgpu::util::DeviceExt;
 
-/// Bytes of live tensors and the most there ever were at once (since the last reset):
-/// the engine's own account of the GPU memory it holds.
-/// The engine's account of the GPU memory it holds, and the buffers of dropped scratch
-/// tensors kept for reuse.
+/// The engine's own account of the GPU memory it holds: bytes of live tensors and kept
+/// scratch buffers, and the most there ever were at once (since the last reset); and
+/// the buffers of dropped scratch tensors kept for reuse.
 #[derive(Debug, Default)]
 pub(crate) struct MemoryTracker {
     current: AtomicU64,
