@@ -225,18 +225,33 @@ impl Gpu {
         let result = f();
         let validation = pollster::block_on(validation.pop());
         let oom = pollster::block_on(oom.pop());
-        if let Some(e) = oom {
-            let _ = e;
-            return Err(GpuError::OutOfMemory { stage: stage.to_string() });
-        }
-        if let Some(e) = validation {
-            return Err(GpuError::Validation { stage: stage.to_string(), message: e.to_string() });
-        }
-        if let Some(message) = self.errors.lock().unwrap_or_else(|p| p.into_inner()).pop() {
-            return Err(GpuError::Validation { stage: stage.to_string(), message });
+        let error = match (oom, validation) {
+            (Some(_), _) => Some(GpuError::OutOfMemory { stage: stage.to_string() }),
+            (None, Some(e)) => {
+                Some(GpuError::Validation { stage: stage.to_string(), message: e.to_string() })
+            }
+            (None, None) => self
+                .errors
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .pop()
+                .map(|message| GpuError::Validation { stage: stage.to_string(), message }),
+        };
+        if let Some(error) = error {
+            return Err(self.lost_or(error));
         }
         self.check_lost()?;
         Ok(result)
+    }
+
+    /// `error`, unless the device is lost: a device destroyed while `checked` runs its
+    /// calls fails them as invalid objects (a buffer made after the loss is invalid
+    /// without an error of its own, and the queue write into it fails validation), and
+    /// that failure is the loss's. wgpu runs its lost callback only once the queue is
+    /// idle, hence the wait; errors are rare, so it costs nothing that matters.
+    fn lost_or(&self, error: GpuError) -> GpuError {
+        let _ = self.device.poll(wgpu::PollType::wait_indefinitely());
+        self.check_lost().err().unwrap_or(error)
     }
 
     fn check_lost(&self) -> Result<(), GpuError> {
@@ -257,5 +272,30 @@ impl Gpu {
             .map(|_| ())
             .map_err(|e| GpuError::DeviceLost(e.to_string()))?;
         self.check_lost()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A device destroyed inside a checked call, after its check for a loss (the race a
+    /// loss in the middle of a run can land in: CI once saw it as a validation error on
+    /// the classical mode's upload of its grey images), is reported as lost, not as the invalid
+    /// buffer the loss leaves behind.
+    #[test]
+    fn a_device_lost_inside_a_checked_call_is_reported_as_lost() {
+        let gpu = Gpu::new().expect("a GPU adapter (install mesa-vulkan-drivers for lavapipe)");
+        let result = gpu.checked("write after the loss", || {
+            gpu.device.destroy();
+            let buffer = gpu.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("made after the loss"),
+                size: 16,
+                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            });
+            gpu.queue.write_buffer(&buffer, 0, &[0; 16]);
+        });
+        assert!(matches!(result, Err(GpuError::DeviceLost(_))), "{result:?}");
     }
 }

@@ -98,8 +98,8 @@ mod tests {
 
     /// Scratch buffers serve the next request of their size on the thread of the one
     /// open schedule, count as held until then, and are freed by a request of another
-    /// size, by a second schedule and by the schedule's drop; outside a schedule a
-    /// dropped scratch tensor is freed at once.
+    /// size that needs their room, by a second schedule and by the schedule's drop;
+    /// outside a schedule a dropped scratch tensor is freed at once.
     #[test]
     fn scratch_buffers_are_reused_by_size_only_within_the_one_open_schedule() {
         let gpu = Gpu::new().expect("a GPU adapter (install mesa-vulkan-drivers for lavapipe)");
