@@ -7,14 +7,18 @@
 // Why subgroups: in attention_registers every lane of a subgroup walks the same keys of
 // the same head and loads each key and value itself, and on lavapipe each storage load
 // is a scalar loop over the lanes. Here the 8 lanes of a subgroup serve 8 neighbouring
-// blocks of LANE_QUERIES = 20 queries of one (sequence, head); for every 8 keys each
+// blocks of LANE_QUERIES = 28 queries of one (sequence, head); for every 8 keys each
 // lane loads one key and its value, and subgroupBroadcast (a register shuffle) hands
 // them to all lanes: a key is loaded once per subgroup instead of once per lane. The online softmax
 // takes four keys per step (attention.wgsl's takes two), so each query's accumulator is
 // rescaled, loaded and stored once per four keys. Measured on lavapipe at ViT-B shapes:
-// four keys per step ~15% faster than two, eight slower; 20 queries per lane ~7% faster
-// than 16 (and than 24, which pads a 1564-token frame to 9 blocks of 192), 12 slower.
-// A 160-query subgroup block wastes 2% of a frame, 16's 128 wasted 6%.
+// four keys per step ~15% faster than two, eight slower. More queries per lane load each
+// key for more queries, and the body runs from L2 at any of these sizes (ARCHITECTURE.md),
+// so the padding of the last block decides: 28 queries per lane (a 224-query subgroup
+// block: 7 per 1564-token frame, 56 per 12512-token global sequence, 0.3% padding each)
+// ran ~8% faster than 20 on frames and ~4% on the global sequence (median of five
+// alternating runs), and 32 (12% padding per frame) no faster on the global sequence;
+// 20 had been ~7% faster than 16 and than 24, and 12 slower.
 // Bodies small enough for the L1 instruction cache (8 queries per lane, 1 or 2 keys per
 // step, each lane loading an eighth of every key) measured no faster. Texel K/V made the
 // 2-key one 12% faster, which only brought it level with this kernel, and that is before
@@ -22,7 +26,7 @@
 //
 // Bindings: those of attention.wgsl. Dispatch: one subgroup per (sequence, head, 8 query
 // blocks), folded 1D over whole workgroups:
-// ceil(batches·heads·ceil(ceil(tokens/20)/8)·8 / 64) workgroups of 64. The host picks
+// ceil(batches·heads·ceil(ceil(tokens/28)/8)·8 / 64) workgroups of 64. The host picks
 // this variant only where the device has subgroups of exactly 8 lanes.
 
 const SUBGROUP_LANES: u32 = 8u;
@@ -52,8 +56,8 @@ fn head_from(h: Head, lane: u32) -> Head {
     return r;
 }
 
-// A lane's LANE_QUERIES = 20 queries: five of attention_registers' groups of four.
-const LANE_QUERIES: u32 = 20u;
+// A lane's LANE_QUERIES = 28 queries: seven of attention_registers' groups of four.
+const LANE_QUERIES: u32 = 28u;
 
 struct Queries {
     g0: QueryGroup,
@@ -61,6 +65,8 @@ struct Queries {
     g2: QueryGroup,
     g3: QueryGroup,
     g4: QueryGroup,
+    g5: QueryGroup,
+    g6: QueryGroup,
 }
 
 // acc·c + Σ_i p_i·v_i over four keys, column by column.
@@ -109,14 +115,15 @@ fn attend4_group(g: QueryGroup, keys: Keys4, valid: vec4<bool>) -> QueryGroup {
 // key j0 < n came first in this loop iteration, so the running max is a real score by
 // then and the state passes through unchanged (c = 1, p = 0). No branch skips such a
 // quad: lavapipe runs both sides of every branch under a lane mask, so the skip only
-// added a masked write of all 20 queries' state (measured ~10% slower).
+// added a masked write of all the queries' state (measured ~10% slower).
 fn attend_quad(qs: Queries, keys: Head, values: Head, t: u32, j0: u32, n: u32) -> Queries {
     let valid = vec4(j0 + t) + vec4(0u, 1u, 2u, 3u) < vec4(n);
     let k = Keys4(head_from(keys, t), head_from(keys, t + 1u), head_from(keys, t + 2u), head_from(keys, t + 3u),
                   head_from(values, t), head_from(values, t + 1u), head_from(values, t + 2u),
                   head_from(values, t + 3u));
     return Queries(attend4_group(qs.g0, k, valid), attend4_group(qs.g1, k, valid), attend4_group(qs.g2, k, valid),
-                   attend4_group(qs.g3, k, valid), attend4_group(qs.g4, k, valid));
+                   attend4_group(qs.g3, k, valid), attend4_group(qs.g4, k, valid), attend4_group(qs.g5, k, valid),
+                   attend4_group(qs.g6, k, valid));
 }
 
 @compute @workgroup_size(WORKGROUP)
@@ -137,7 +144,8 @@ fn attention_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_inv
     let token = ((subgroup % subgroup_blocks) * SUBGROUP_LANES + lane) * LANE_QUERIES;
     var qs = Queries(start_group(first, token, head), start_group(first, token + 4u, head),
                      start_group(first, token + 8u, head), start_group(first, token + 12u, head),
-                     start_group(first, token + 16u, head));
+                     start_group(first, token + 16u, head), start_group(first, token + 20u, head),
+                     start_group(first, token + 24u, head));
     for (var j0 = 0u; j0 < n; j0 += SUBGROUP_LANES) {
         let key = head_offset(first + min(j0 + lane, n - 1u), head);
         let keys = load_head(K, key);
@@ -151,5 +159,7 @@ fn attention_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_inv
         finish_group(first, token + 8u, head, qs.g2);
         finish_group(first, token + 12u, head, qs.g3);
         finish_group(first, token + 16u, head, qs.g4);
+        finish_group(first, token + 20u, head, qs.g5);
+        finish_group(first, token + 24u, head, qs.g6);
     }
 }

@@ -21,7 +21,7 @@ use s2smvs_runtime::{Gpu, GpuError, Tensor};
 
 // Mirrors of the WGSL constants that shape the dispatch.
 const QUERIES: u64 = 16;
-const LANE_QUERIES: u64 = 20;
+const LANE_QUERIES: u64 = 28;
 const TILE_THREADS: u64 = 64;
 const SUBGROUP_LANES: u64 = 8;
 
@@ -43,7 +43,7 @@ pub enum AttentionVariant {
     /// 64 queries per workgroup, one per thread, keys and values staged through
     /// workgroup memory 32 at a time.
     Tiled,
-    /// 20 queries per lane (Registers' groups of four), with the 8 lanes of a subgroup on
+    /// 28 queries per lane (Registers' groups of four), with the 8 lanes of a subgroup on
     /// one head: each lane loads one of every 8 keys and values and broadcasts it to the
     /// others (CPU rasterisers with 8-lane subgroups).
     Subgroups,
@@ -258,7 +258,7 @@ mod tests {
     /// Frame attention shapes off every block edge: N = 97 (not a multiple of 16, 64, the
     /// 32-key tile or the 8 keys a subgroup loads at once; odd, so the last key pair has
     /// one key; the last 8 keys hold one real key, so a whole quad of four is past the
-    /// end; 7 query blocks of 16 and 5 of 20, so subgroup lanes have none), 3 sequences,
+    /// end; 7 query blocks of 16 and 4 of 28, so subgroup lanes have none), 3 sequences,
     /// 2 heads of 32 (the test-sized model) and of 64 (base).
     #[test]
     fn frame_attention_matches_the_reference_on_awkward_sizes() {
@@ -276,7 +276,7 @@ mod tests {
 
     /// Global attention: one sequence of 3 views' tokens (291 = 3·97, not a multiple of
     /// any tile), more (sequence, head) pairs than one workgroup of 8 subgroups holds
-    /// (3·4 heads of 150 tokens: 12 subgroups of 160 queries; 150 = 18·8 + 6 ends on a
+    /// (3·4 heads of 150 tokens: 12 subgroups of 224 queries; 150 = 18·8 + 6 ends on a
     /// whole pair; 291 tokens take 2 subgroups per head), and the other head sizes the
     /// kernel holds.
     #[test]
