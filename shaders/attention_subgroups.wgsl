@@ -7,27 +7,32 @@
 // Why subgroups: in attention_registers every lane of a subgroup walks the same keys of
 // the same head and loads each key and value itself, and on lavapipe each storage load
 // is a scalar loop over the lanes. Here the 8 lanes of a subgroup serve 8 neighbouring
-// blocks of LANE_QUERIES = 28 queries of one (sequence, head); for every 8 keys each
-// lane loads one key and its value, and subgroupBroadcast (a register shuffle) hands
-// them to all lanes: a key is loaded once per subgroup instead of once per lane. The online softmax
-// takes four keys per step (attention.wgsl's takes two), so each query's accumulator is
-// rescaled, loaded and stored once per four keys. Measured on lavapipe at ViT-B shapes:
-// four keys per step ~15% faster than two, eight slower. More queries per lane load each
-// key for more queries, and the body runs from L2 at any of these sizes (ARCHITECTURE.md),
-// so the padding of the last block decides: 28 queries per lane (a 224-query subgroup
-// block: 7 per 1564-token frame, 56 per 12512-token global sequence, 0.3% padding each)
-// ran ~8% faster than 20 on frames and ~4% on the global sequence (median of five
-// alternating runs), and 32 (12% padding per frame) no faster on the global sequence;
-// 20 had been ~7% faster than 16 and than 24, and 12 slower.
+// blocks of 4·LANE_GROUPS queries of one (sequence, head); for every 8 keys each lane
+// loads one key and its value, and subgroupBroadcast (a register shuffle) hands them to
+// all lanes: a key is loaded once per subgroup instead of once per lane. The online
+// softmax takes four keys per step (attention.wgsl's takes two), so each query's
+// accumulator is rescaled, loaded and stored once per four keys. Measured on lavapipe at
+// ViT-B shapes: four keys per step ~15% faster than two, eight slower; 16 keys per loop
+// iteration (two per lane) ~15% slower.
+// Queries per lane: each loaded key serves more queries with more of them, and the body
+// runs from L2 at any of these sizes (ARCHITECTURE.md), so what else decides is the
+// padding of the last 8-lane block. 28 per lane (a 224-query block: 0.3% padding on a
+// 1564-token frame and on the 12512-token global sequence, against 2% and 1% for 20)
+// ran ~8% faster than 20 on frames and ~4% on the global sequence (medians of five
+// alternating runs), ~4% per query-key pair; 32 (12% padding per frame) was no faster
+// on the global sequence, and 20 had been ~7% faster than 16 and than 24, 12 slower.
+// Where 28's block pads much more (1369 tokens at 518 x 518: 1568 against 1440), 20
+// costs less, so both are compiled and the host picks per sequence length.
 // Bodies small enough for the L1 instruction cache (8 queries per lane, 1 or 2 keys per
 // step, each lane loading an eighth of every key) measured no faster. Texel K/V made the
-// 2-key one 12% faster, which only brought it level with this kernel, and that is before
-// the copies of K and V it needs (ARCHITECTURE.md, the llvmpipe facts).
+// 2-key one 12% faster, which only brought it level with the 20-query kernel, and that
+// is before the copies of K and V it needs (ARCHITECTURE.md, the llvmpipe facts); with
+// 28 queries it measured no faster at all.
 //
 // Bindings: those of attention.wgsl. Dispatch: one subgroup per (sequence, head, 8 query
 // blocks), folded 1D over whole workgroups:
-// ceil(batches·heads·ceil(ceil(tokens/28)/8)·8 / 64) workgroups of 64. The host picks
-// this variant only where the device has subgroups of exactly 8 lanes.
+// ceil(batches·heads·ceil(ceil(tokens/(4·LANE_GROUPS))/8)·8 / 64) workgroups of 64. The
+// host picks this variant only where the device has subgroups of exactly 8 lanes.
 
 const SUBGROUP_LANES: u32 = 8u;
 
@@ -56,8 +61,10 @@ fn head_from(h: Head, lane: u32) -> Head {
     return r;
 }
 
-// A lane's LANE_QUERIES = 28 queries: seven of attention_registers' groups of four.
-const LANE_QUERIES: u32 = 28u;
+// A lane's queries: LANE_GROUPS of attention_registers' groups of four, 5 or 7 (20 or 28
+// queries; the host picks per sequence length, attention.rs). Groups past LANE_GROUPS are
+// neither loaded, updated nor stored (the branches fold at pipeline creation).
+override LANE_GROUPS: u32 = 7u;
 
 struct Queries {
     g0: QueryGroup,
@@ -110,7 +117,7 @@ fn attend4_group(g: QueryGroup, keys: Keys4, valid: vec4<bool>) -> QueryGroup {
                       attend4(g.d, keys, valid));
 }
 
-// Keys j0 + t … j0 + t + 3 (held by lanes t … t + 3, `t` a constant) for all 20
+// Keys j0 + t … j0 + t + 3 (held by lanes t … t + 3, `t` a constant) for all the lane's
 // queries. Keys past the sequence weigh exactly 0 (attend4), even where all four are:
 // key j0 < n came first in this loop iteration, so the running max is a real score by
 // then and the state passes through unchanged (c = 1, p = 0). No branch skips such a
@@ -121,9 +128,12 @@ fn attend_quad(qs: Queries, keys: Head, values: Head, t: u32, j0: u32, n: u32) -
     let k = Keys4(head_from(keys, t), head_from(keys, t + 1u), head_from(keys, t + 2u), head_from(keys, t + 3u),
                   head_from(values, t), head_from(values, t + 1u), head_from(values, t + 2u),
                   head_from(values, t + 3u));
-    return Queries(attend4_group(qs.g0, k, valid), attend4_group(qs.g1, k, valid), attend4_group(qs.g2, k, valid),
-                   attend4_group(qs.g3, k, valid), attend4_group(qs.g4, k, valid), attend4_group(qs.g5, k, valid),
-                   attend4_group(qs.g6, k, valid));
+    var next = Queries(attend4_group(qs.g0, k, valid), attend4_group(qs.g1, k, valid),
+                       attend4_group(qs.g2, k, valid), attend4_group(qs.g3, k, valid),
+                       attend4_group(qs.g4, k, valid), qs.g5, qs.g6);
+    if (LANE_GROUPS > 5u) { next.g5 = attend4_group(qs.g5, k, valid); }
+    if (LANE_GROUPS > 6u) { next.g6 = attend4_group(qs.g6, k, valid); }
+    return next;
 }
 
 @compute @workgroup_size(WORKGROUP)
@@ -132,7 +142,8 @@ fn attention_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_inv
                        @builtin(subgroup_invocation_id) lane: u32) {
     let subgroup = thread_index(wid, lid, groups) / SUBGROUP_LANES;
     let n = params.tokens;
-    let blocks = (n + LANE_QUERIES - 1u) / LANE_QUERIES;
+    let lane_queries = 4u * LANE_GROUPS;
+    let blocks = (n + lane_queries - 1u) / lane_queries;
     let subgroup_blocks = (blocks + SUBGROUP_LANES - 1u) / SUBGROUP_LANES;
     // Every lane of a subgroup has the same head and sequence. Subgroups past the end redo
     // the last (sequence, head) and store nothing; lanes past the last block redo its
@@ -141,11 +152,15 @@ fn attention_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_inv
     let sequence = min(subgroup / (subgroup_blocks * params.heads), params.batches - 1u);
     let stores = subgroup < params.batches * params.heads * subgroup_blocks;
     let first = sequence * n;
-    let token = ((subgroup % subgroup_blocks) * SUBGROUP_LANES + lane) * LANE_QUERIES;
-    var qs = Queries(start_group(first, token, head), start_group(first, token + 4u, head),
-                     start_group(first, token + 8u, head), start_group(first, token + 12u, head),
-                     start_group(first, token + 16u, head), start_group(first, token + 20u, head),
-                     start_group(first, token + 24u, head));
+    let token = ((subgroup % subgroup_blocks) * SUBGROUP_LANES + lane) * lane_queries;
+    var qs: Queries;
+    qs.g0 = start_group(first, token, head);
+    qs.g1 = start_group(first, token + 4u, head);
+    qs.g2 = start_group(first, token + 8u, head);
+    qs.g3 = start_group(first, token + 12u, head);
+    qs.g4 = start_group(first, token + 16u, head);
+    if (LANE_GROUPS > 5u) { qs.g5 = start_group(first, token + 20u, head); }
+    if (LANE_GROUPS > 6u) { qs.g6 = start_group(first, token + 24u, head); }
     for (var j0 = 0u; j0 < n; j0 += SUBGROUP_LANES) {
         let key = head_offset(first + min(j0 + lane, n - 1u), head);
         let keys = load_head(K, key);
@@ -159,7 +174,7 @@ fn attention_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_inv
         finish_group(first, token + 8u, head, qs.g2);
         finish_group(first, token + 12u, head, qs.g3);
         finish_group(first, token + 16u, head, qs.g4);
-        finish_group(first, token + 20u, head, qs.g5);
-        finish_group(first, token + 24u, head, qs.g6);
+        if (LANE_GROUPS > 5u) { finish_group(first, token + 20u, head, qs.g5); }
+        if (LANE_GROUPS > 6u) { finish_group(first, token + 24u, head, qs.g6); }
     }
 }

@@ -84,7 +84,11 @@ impl MultiViewCost {
     pub fn new(gpu: &Gpu) -> Result<Self, GpuError> {
         const ONE_PAGE: &[(&str, f64)] = &[("PAGED", 0.0)];
         const PAGED: &[(&str, f64)] = &[("PAGED", 1.0)];
-        let variant = |label, entry, constants| Variant { label, entry, constants };
+        let variant = |label, entry, constants: &[(&'static str, f64)]| Variant {
+            label,
+            entry,
+            constants: constants.to_vec(),
+        };
         let variants = [
             variant("global", "global_cost_volume", ONE_PAGE),
             variant("global paged", "global_cost_volume", PAGED),

@@ -98,7 +98,7 @@ pub const WORKGROUP: u64 = 64;
 pub struct Variant {
     pub label: &'static str,
     pub entry: &'static str,
-    pub constants: &'static [(&'static str, f64)],
+    pub constants: Vec<(&'static str, f64)>,
 }
 
 /// One kernel family compiled on a device: its entry points as compute pipelines
@@ -134,7 +134,7 @@ impl Shader {
 
     pub fn new(gpu: &Gpu, file: &'static str, entries: &[&'static str]) -> Result<Shader, GpuError> {
         let variants: Vec<Variant> =
-            entries.iter().map(|e| Variant { label: e, entry: e, constants: &[] }).collect();
+            entries.iter().map(|e| Variant { label: e, entry: e, constants: Vec::new() }).collect();
         Self::with_variants(gpu, file, &variants)
     }
 
@@ -166,7 +166,7 @@ impl Shader {
                         module: &module,
                         entry_point: Some(v.entry),
                         compilation_options: wgpu::PipelineCompilationOptions {
-                            constants: v.constants,
+                            constants: &v.constants,
                             ..Default::default()
                         },
                         cache: None,

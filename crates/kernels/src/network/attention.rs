@@ -21,18 +21,37 @@ use s2smvs_runtime::{Gpu, GpuError, Tensor};
 
 // Mirrors of the WGSL constants that shape the dispatch.
 const QUERIES: u64 = 16;
-const LANE_QUERIES: u64 = 28;
 const TILE_THREADS: u64 = 64;
 const SUBGROUP_LANES: u64 = 8;
 
-/// The head sizes the kernel holds (as 1 to 4 mat4 of 16 values), with their pipeline
-/// constants.
-const HEAD_DIMS: [(u32, &[(&str, f64)]); 4] = [
-    (16, &[("HEAD_DIM", 16.0)]),
-    (32, &[("HEAD_DIM", 32.0)]),
-    (48, &[("HEAD_DIM", 48.0)]),
-    (64, &[("HEAD_DIM", 64.0)]),
-];
+/// The head sizes the kernel holds (as 1 to 4 mat4 of 16 values).
+const HEAD_DIMS: [u32; 4] = [16, 32, 48, 64];
+
+/// The Subgroups kernel's pipelines: queries per lane (its LANE_GROUPS groups of four),
+/// the time per query-key pair relative to 28's, and the pipeline's label. Each loaded
+/// key serves more queries at 28, measured ~4% less time per pair than 20 at ViT-B
+/// shapes (attention_subgroups.wgsl), but its 224-query lane block can pad a sequence by
+/// more than 20's 160-query one.
+const LANE_QUERIES: [(u32, f64, &str); 2] =
+    [(28, 1.0, "attention_subgroups 28/lane"), (20, 1.04, "attention_subgroups 20/lane")];
+
+/// The Subgroups pipeline (of [`LANE_QUERIES`]) that takes least time on sequences of
+/// `tokens`: each sequence costs its length padded to whole 8-lane blocks, times the
+/// time per pair.
+fn subgroup_pipeline(tokens: u32) -> &'static (u32, f64, &'static str) {
+    let cost = |&(queries, pair_time, _): &(u32, f64, &str)| {
+        let block = queries as u64 * SUBGROUP_LANES;
+        (tokens as u64).div_ceil(block) as f64 * block as f64 * pair_time
+    };
+    LANE_QUERIES.iter().min_by(|a, b| cost(a).total_cmp(&cost(b))).expect("LANE_QUERIES is not empty")
+}
+
+/// The queries per lane the Subgroups kernel takes on sequences of `tokens`: 28 for the
+/// base model's 1564-token frames and their 8-view global sequence, 20 where 28's
+/// block would pad much more (1369-token frames at 518 x 518).
+pub fn lane_queries(tokens: u32) -> u32 {
+    subgroup_pipeline(tokens).0
+}
 
 /// Which implementation runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -43,9 +62,9 @@ pub enum AttentionVariant {
     /// 64 queries per workgroup, one per thread, keys and values staged through
     /// workgroup memory 32 at a time.
     Tiled,
-    /// 28 queries per lane (Registers' groups of four), with the 8 lanes of a subgroup on
-    /// one head: each lane loads one of every 8 keys and values and broadcasts it to the
-    /// others (CPU rasterisers with 8-lane subgroups).
+    /// 20 or 28 queries per lane ([`lane_queries`]: Registers' groups of four), with the
+    /// 8 lanes of a subgroup on one head: each lane loads one of every 8 keys and values
+    /// and broadcasts it to the others (CPU rasterisers with 8-lane subgroups).
     Subgroups,
 }
 
@@ -112,14 +131,22 @@ impl Attention {
     /// `GpuError::Unsupported` where [`AttentionVariant::runs_on`] says no). Panics on a head_dim
     /// the kernel does not hold: the model's config fixes it, so that is a program error.
     pub fn with_variant(gpu: &Gpu, head_dim: u32, variant: AttentionVariant) -> Result<Self, GpuError> {
-        let constants = HEAD_DIMS
-            .iter()
-            .find(|(d, _)| *d == head_dim)
-            .unwrap_or_else(|| panic!("attention: head_dim {head_dim} is not one of 16, 32, 48, 64"))
-            .1;
+        assert!(HEAD_DIMS.contains(&head_dim), "attention: head_dim {head_dim} is not one of {HEAD_DIMS:?}");
         let entry = variant.entry();
-        let shader =
-            Shader::with_variants(gpu, variant.file(), &[Variant { label: entry, entry, constants }])?;
+        let head = ("HEAD_DIM", head_dim as f64);
+        let variants: Vec<Variant> = match variant {
+            AttentionVariant::Subgroups => LANE_QUERIES
+                .iter()
+                .map(|&(queries, _, label)| Variant {
+                    label,
+                    entry,
+                    constants: vec![head, ("LANE_GROUPS", (queries / 4) as f64)],
+                })
+                .collect(),
+            _ => vec![Variant { label: entry, entry, constants: vec![head] }],
+        };
+        // Each pipeline compiles at its first dispatch: one never picked costs nothing.
+        let shader = Shader::with_variants(gpu, variant.file(), &variants)?;
         Ok(Attention { shader, variant, head_dim })
     }
 
@@ -183,24 +210,26 @@ impl Attention {
                 self.shader.dispatch_workgroups(gpu, pass, entry, &bindings, groups);
             }
             AttentionVariant::Subgroups => {
+                let &(queries, _, label) = subgroup_pipeline(tokens);
                 let subgroups = batches as u64
                     * heads as u64
-                    * (tokens as u64).div_ceil(LANE_QUERIES).div_ceil(SUBGROUP_LANES);
-                self.shader.dispatch(gpu, pass, entry, &bindings, subgroups * SUBGROUP_LANES);
+                    * (tokens as u64).div_ceil(queries as u64).div_ceil(SUBGROUP_LANES);
+                self.shader.dispatch(gpu, pass, label, &bindings, subgroups * SUBGROUP_LANES);
             }
         }
         Ok(())
     }
 
     /// GFLOP/s of `shape` (zero inputs: the arithmetic does not depend on the values),
-    /// averaged over `repeats` runs after a warm-up on its first 64 tokens.
+    /// averaged over `repeats` runs after a warm-up on one (sequence, head) of it.
     pub fn benchmark(&self, gpu: &Gpu, shape: AttentionShape, repeats: u32) -> Result<f64, GpuError> {
         let rows = shape.batches as u64 * shape.tokens as u64;
         let width = shape.heads as u64 * self.head_dim as u64;
         let zeros = |name: &str| gpu.zeros(name, rows * width * 4);
         let (q, k, v, out) =
             (zeros("bench q")?, zeros("bench k")?, zeros("bench v")?, zeros("bench attention out")?);
-        let small = AttentionShape { batches: 1, tokens: shape.tokens.min(64), ..shape };
+        // The warm-up compiles the pipeline the shape runs: Subgroups picks it by length.
+        let small = AttentionShape { batches: 1, heads: 1, ..shape };
         let seconds = super::matmul::seconds_per_run(
             gpu,
             repeats,
@@ -255,41 +284,63 @@ mod tests {
         runs
     }
 
-    /// Frame attention shapes off every block edge: N = 97 (not a multiple of 16, 64, the
-    /// 32-key tile or the 8 keys a subgroup loads at once; odd, so the last key pair has
-    /// one key; the last 8 keys hold one real key, so a whole quad of four is past the
-    /// end; 7 query blocks of 16 and 4 of 28, so subgroup lanes have none), 3 sequences,
-    /// 2 heads of 32 (the test-sized model) and of 64 (base).
+    /// Frame attention shapes off every block edge: N = 97 and 169 (not multiples of 16,
+    /// 64, the 32-key tile or the 8 keys a subgroup loads at once; odd, so the last key
+    /// pair has one key; the last 8 keys hold one real key, so a whole quad of four is
+    /// past the end; 7 and 11 query blocks of 16, and for Subgroups 5 blocks of 20 and 7
+    /// of 28, so subgroup lanes have none), 3 sequences, 2 heads of 32 (the test-sized
+    /// model) and of 64 (base).
     #[test]
     fn frame_attention_matches_the_reference_on_awkward_sizes() {
+        assert_eq!((lane_queries(97), lane_queries(169)), (20, 28), "both Subgroups pipelines run");
         let gpu = test_scenes::gpu();
         for variant in variants() {
             for head_dim in [32, 64] {
                 let kernel = Attention::with_variant(gpu, head_dim, variant).unwrap();
-                for spread in [1.0, 4.0] {
-                    check(&kernel, AttentionShape { batches: 3, tokens: 97, heads: 2 }, spread);
+                for tokens in [97, 169] {
+                    for spread in [1.0, 4.0] {
+                        check(&kernel, AttentionShape { batches: 3, tokens, heads: 2 }, spread);
+                    }
                 }
                 check(&kernel, AttentionShape { batches: 2, tokens: 1, heads: 3 }, 1.0);
             }
         }
     }
 
-    /// Global attention: one sequence of 3 views' tokens (291 = 3·97, not a multiple of
-    /// any tile), more (sequence, head) pairs than one workgroup of 8 subgroups holds
-    /// (3·4 heads of 150 tokens: 12 subgroups of 224 queries; 150 = 18·8 + 6 ends on a
-    /// whole pair; 291 tokens take 2 subgroups per head), and the other head sizes the
-    /// kernel holds.
+    /// Global attention: one sequence of 3 views' tokens (291 = 3·97 and 445, not
+    /// multiples of any tile; 2 subgroups per head at 20 and at 28 queries per lane),
+    /// more (sequence, head) pairs than one workgroup of 8 subgroups holds (3·4 heads of
+    /// 150 and of 169 tokens: 12 subgroups of 160 and of 224 queries; 150 = 18·8 + 6 ends
+    /// on a whole pair), and the other head sizes the kernel holds.
     #[test]
     fn global_attention_and_every_head_size_match_the_reference() {
+        assert_eq!((lane_queries(291), lane_queries(445)), (20, 28), "both Subgroups pipelines run");
+        assert_eq!((lane_queries(150), lane_queries(169)), (20, 28));
         let gpu = test_scenes::gpu();
         for variant in variants() {
             let kernel = Attention::with_variant(gpu, 32, variant).unwrap();
             check(&kernel, AttentionShape { batches: 1, tokens: 291, heads: 2 }, 2.0);
+            check(&kernel, AttentionShape { batches: 1, tokens: 445, heads: 2 }, 2.0);
             check(&kernel, AttentionShape { batches: 3, tokens: 150, heads: 4 }, 2.0);
+            check(&kernel, AttentionShape { batches: 3, tokens: 169, heads: 4 }, 2.0);
             for head_dim in [16, 48] {
                 let kernel = Attention::with_variant(gpu, head_dim, variant).unwrap();
                 check(&kernel, AttentionShape { batches: 2, tokens: 45, heads: 3 }, 2.0);
             }
+        }
+    }
+
+    /// The base model's sequences take 28 queries per lane (frames of 1564 tokens, with
+    /// the encoder's class token 1565, and the global sequences of 8 and 16 views), which
+    /// 20 would pad by up to 2% (28: 0.3%); frames of 1369 (518 x 518) and 1600 tokens
+    /// (560 x 560), which 28 would pad by 15% and 12%, take 20 (5% and none).
+    #[test]
+    fn the_subgroup_pipeline_pads_the_least_for_its_speed() {
+        for tokens in [1564, 1565, 8 * 1564, 16 * 1564] {
+            assert_eq!(lane_queries(tokens), 28, "{tokens} tokens");
+        }
+        for tokens in [1369, 1600] {
+            assert_eq!(lane_queries(tokens), 20, "{tokens} tokens");
         }
     }
 }

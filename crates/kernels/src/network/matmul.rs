@@ -194,7 +194,7 @@ impl MatmulVariant {
             .labels()
             .into_iter()
             .zip(&FUSION_CONSTANTS)
-            .map(|(label, constants)| Variant { label, entry, constants })
+            .map(|(label, constants)| Variant { label, entry, constants: constants.to_vec() })
             .collect();
         Shader::with_variants(gpu, self.file(), &variants)
     }
