@@ -145,7 +145,7 @@ impl Attention {
                 .collect(),
             _ => vec![Variant { label: entry, entry, constants: vec![head] }],
         };
-        // Each pipeline compiles at its first dispatch: one never picked costs nothing.
+        // lavapipe compiles a pipeline at its first dispatch: one never picked costs nothing.
         let shader = Shader::with_variants(gpu, variant.file(), &variants)?;
         Ok(Attention { shader, variant, head_dim })
     }
