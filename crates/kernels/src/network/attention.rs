@@ -37,20 +37,15 @@ const LANE_QUERIES: [(u32, f64, &str); 2] =
 
 /// The Subgroups pipeline (of [`LANE_QUERIES`]) that takes least time on sequences of
 /// `tokens`: each sequence costs its length padded to whole 8-lane blocks, times the
-/// time per pair.
+/// time per pair. 28 queries per lane for the base model's 1564-token frames and their
+/// global sequences, 20 where 28's block would pad much more (1369-token frames at
+/// 518 x 518).
 fn subgroup_pipeline(tokens: u32) -> &'static (u32, f64, &'static str) {
     let cost = |&(queries, pair_time, _): &(u32, f64, &str)| {
         let block = queries as u64 * SUBGROUP_LANES;
         (tokens as u64).div_ceil(block) as f64 * block as f64 * pair_time
     };
     LANE_QUERIES.iter().min_by(|a, b| cost(a).total_cmp(&cost(b))).expect("LANE_QUERIES is not empty")
-}
-
-/// The queries per lane the Subgroups kernel takes on sequences of `tokens`: 28 for the
-/// base model's 1564-token frames and their 8-view global sequence, 20 where 28's
-/// block would pad much more (1369-token frames at 518 x 518).
-pub fn lane_queries(tokens: u32) -> u32 {
-    subgroup_pipeline(tokens).0
 }
 
 /// Which implementation runs.
@@ -62,9 +57,9 @@ pub enum AttentionVariant {
     /// 64 queries per workgroup, one per thread, keys and values staged through
     /// workgroup memory 32 at a time.
     Tiled,
-    /// 20 or 28 queries per lane ([`lane_queries`]: Registers' groups of four), with the
-    /// 8 lanes of a subgroup on one head: each lane loads one of every 8 keys and values
-    /// and broadcasts it to the others (CPU rasterisers with 8-lane subgroups).
+    /// 20 or 28 queries per lane (Registers' groups of four; picked per sequence length),
+    /// with the 8 lanes of a subgroup on one head: each lane loads one of every 8 keys and
+    /// values and broadcasts it to the others (CPU rasterisers with 8-lane subgroups).
     Subgroups,
 }
 
@@ -274,6 +269,11 @@ mod tests {
             tol,
             tol,
         );
+    }
+
+    /// The queries per lane the Subgroups kernel takes on sequences of `tokens`.
+    fn lane_queries(tokens: u32) -> u32 {
+        subgroup_pipeline(tokens).0
     }
 
     /// Every variant this device runs (Subgroups on lavapipe, where CI runs).
