@@ -21,9 +21,14 @@
 // clamped; S = sum F, Q = sum |F|^2 over the n seeing views; cost = (|S|^2 - Q) / (n(n-1)),
 // 0 when n < 2. One pass over the views, the 64-channel sum held in 16 vec4 registers.
 // Features are pixel-major [V,h,w,64] as vec4, split over up to four bindings ("pages")
-// of views_per_page views each so all views stay bound when they exceed one binding.
+// of views_per_page views each so all views stay bound when they exceed one binding;
+// or, with TEXEL_FEATURES, the same values as one rgba32float texture array, layer v
+// holding view v and texel (16x + c, y) channels 4c … 4c + 3 of block (x, y). CPU
+// rasterisers read the texels: lavapipe fetches a texel for all lanes at once, where a
+// storage load is a loop over the lanes, and the global volume ran ~30% faster so.
 // Bindings: 0 params, 1 cameras [V], 2 depths [T], 3..6 feature pages, 7 costs (rw),
-//           8 prior depth [all V, h, w] (refine only), 9 grey images [V, H, W] (exact blocks).
+//           8 prior depth [all V, h, w] (refine only), 9 grey images [V, H, W] (exact blocks),
+//           10 feature texels.
 // Dispatch: one thread per output value, ceil(count / 64) workgroups, folded.
 
 struct Params {
@@ -50,12 +55,15 @@ struct Params {
 @group(0) @binding(7) var<storage, read_write> costs: array<f32>;
 @group(0) @binding(8) var<storage, read> prior: array<f32>;
 @group(0) @binding(9) var<storage, read> grey: array<f32>;
+@group(0) @binding(10) var feature_texels: texture_2d_array<f32>;
 
 const VEC4S: u32 = 16u;
 
 // Pipeline constants: PAGED when the features span more than one page (otherwise the
-// page switch folds away), EXACT_BLOCKS for the exact-block sweep.
+// page switch folds away), TEXEL_FEATURES when they are texels, EXACT_BLOCKS for the
+// exact-block sweep.
 override PAGED: bool = true;
+override TEXEL_FEATURES: bool = false;
 override EXACT_BLOCKS: bool = false;
 
 fn feature(page: u32, index: u32) -> vec4<f32> {
@@ -91,6 +99,16 @@ fn interpolated_feature(v: u32, f: vec2<f32>, out: ptr<function, array<vec4<f32>
     let w01 = t.x * (1.0 - t.y);
     let w10 = (1.0 - t.x) * t.y;
     let w11 = t.x * t.y;
+    if (TEXEL_FEATURES) {
+        let layer = i32(v);
+        for (var c = 0u; c < VEC4S; c++) {
+            (*out)[c] = w00 * textureLoad(feature_texels, vec2(x0 * VEC4S + c, y0), layer, 0)
+                      + w01 * textureLoad(feature_texels, vec2(x1 * VEC4S + c, y0), layer, 0)
+                      + w10 * textureLoad(feature_texels, vec2(x0 * VEC4S + c, y1), layer, 0)
+                      + w11 * textureLoad(feature_texels, vec2(x1 * VEC4S + c, y1), layer, 0);
+        }
+        return;
+    }
     for (var c = 0u; c < VEC4S; c++) {
         (*out)[c] = w00 * feature(page, i00 + c) + w01 * feature(page, i01 + c)
                   + w10 * feature(page, i10 + c) + w11 * feature(page, i11 + c);

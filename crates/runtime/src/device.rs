@@ -38,6 +38,8 @@ pub struct AdapterReport {
     pub subgroup_lanes: Option<u32>,
     /// The longest side of a 2D texture, in texels.
     pub max_texture_side: u32,
+    /// The most layers of a 2D texture array.
+    pub max_texture_layers: u32,
 }
 
 impl std::fmt::Display for AdapterReport {
@@ -139,6 +141,7 @@ impl Gpu {
                 && info.subgroup_min_size == info.subgroup_max_size)
                 .then_some(info.subgroup_min_size),
             max_texture_side: limits.max_texture_dimension_2d,
+            max_texture_layers: limits.max_texture_array_layers,
         };
         let errors = Arc::new(Mutex::new(Vec::new()));
         let sink = errors.clone();

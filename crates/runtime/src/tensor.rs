@@ -182,6 +182,8 @@ pub struct Texels {
     pub view: wgpu::TextureView,
     pub width: u32,
     pub height: u32,
+    /// Layers of a texture array (its view is a 2D array); 0 for a plain 2D texture.
+    pub layers: u32,
     pub bytes: u64,
     pub name: String,
     tracker: Arc<MemoryTracker>,
@@ -358,6 +360,91 @@ impl Gpu {
             view,
             width,
             height,
+            layers: 0,
+            bytes,
+            name: name.to_string(),
+            tracker: self.memory.clone(),
+        })
+    }
+
+    /// Whether a texture array of `layers` layers of `width` x `height` texels fits the device.
+    pub fn texel_layers_fit(&self, width: u32, height: u32, layers: u32) -> bool {
+        self.texels_fit(width, height) && (1..=self.report.max_texture_layers).contains(&layers)
+    }
+
+    /// The pages of `paged` (`layers` items in all, each `height` rows of `width`
+    /// rgba32float texels as they lie in memory) copied into one texture array, layer i
+    /// holding item i. The copy is submitted here, after whatever was submitted before
+    /// it. Refuses a shape beyond the device's limits ([`Gpu::texel_layers_fit`]) with
+    /// `TensorTooLarge`; `width` must make a row a whole multiple of 256 bytes, as
+    /// buffer-to-texture copies require (a program error otherwise).
+    pub fn texel_array_from_pages(
+        &self,
+        name: &str,
+        paged: &PagedTensor,
+        width: u32,
+        height: u32,
+        layers: u32,
+    ) -> Result<Texels, GpuError> {
+        let row_bytes = 16 * width;
+        assert!(row_bytes.is_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT), "{name}: {width} texels a row");
+        let layer_bytes = row_bytes as u64 * height as u64;
+        let bytes = layer_bytes * layers as u64;
+        if !self.texel_layers_fit(width, height, layers) {
+            let side = self.report.max_texture_side as u64;
+            let limit = 16 * side * side * self.report.max_texture_layers as u64;
+            return Err(GpuError::TensorTooLarge { name: name.to_string(), bytes, limit });
+        }
+        let texture = self.checked(name, || {
+            let texture = self.device.create_texture(&wgpu::TextureDescriptor {
+                label: Some(name),
+                size: wgpu::Extent3d { width, height, depth_or_array_layers: layers },
+                mip_level_count: 1,
+                sample_count: 1,
+                dimension: wgpu::TextureDimension::D2,
+                format: wgpu::TextureFormat::Rgba32Float,
+                usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+                view_formats: &[],
+            });
+            let mut encoder =
+                self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(name) });
+            let mut first = 0;
+            for page in &paged.pages {
+                let count = (page.bytes / layer_bytes).min((layers - first) as u64) as u32;
+                encoder.copy_buffer_to_texture(
+                    wgpu::TexelCopyBufferInfo {
+                        buffer: &page.buffer,
+                        layout: wgpu::TexelCopyBufferLayout {
+                            offset: 0,
+                            bytes_per_row: Some(row_bytes),
+                            rows_per_image: Some(height),
+                        },
+                    },
+                    wgpu::TexelCopyTextureInfo {
+                        texture: &texture,
+                        mip_level: 0,
+                        origin: wgpu::Origin3d { x: 0, y: 0, z: first },
+                        aspect: wgpu::TextureAspect::All,
+                    },
+                    wgpu::Extent3d { width, height, depth_or_array_layers: count },
+                );
+                first += count;
+            }
+            assert_eq!(first, layers, "{name}: the pages hold {first} of {layers} layers");
+            self.queue.submit([encoder.finish()]);
+            texture
+        })?;
+        let view = texture.create_view(&wgpu::TextureViewDescriptor {
+            dimension: Some(wgpu::TextureViewDimension::D2Array),
+            ..Default::default()
+        });
+        self.memory.allocate(bytes);
+        Ok(Texels {
+            texture,
+            view,
+            width,
+            height,
+            layers,
             bytes,
             name: name.to_string(),
             tracker: self.memory.clone(),

@@ -383,12 +383,8 @@ impl Classical {
             })?;
             tensors.push(features);
         }
-        let features = GpuFeatures {
-            tensor: PagedTensor { pages: tensors, items_per_page: pages[0].len() },
-            views: v,
-            width: p.feature_width,
-            height: p.feature_height,
-        };
+        let pages = PagedTensor { pages: tensors, items_per_page: pages[0].len() };
+        let features = GpuFeatures::paged(pages, v, p.feature_width, p.feature_height).for_adapter(gpu)?;
         let report = ClassicalReport { grids: vec![], ranges: vec![], stages: vec![], peak_memory: 0 };
         Ok(Pipeline {
             schedule,

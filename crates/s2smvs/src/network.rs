@@ -1429,15 +1429,9 @@ impl NetworkGpu {
         })?;
         let frustum = FrustumBounds::decode(&gpu.read::<u32>(&bounds)?)?;
         let grid = GlobalGrid::new(frustum, &inputs.host_cameras[0], t as usize);
-        let gpu_features = GpuFeatures {
-            tensor: PagedTensor {
-                pages: pages.into_iter().map(|(_, _, p)| p).collect(),
-                items_per_page: per_page,
-            },
-            views: v,
-            width: fw,
-            height: fh,
-        };
+        let pages =
+            PagedTensor { pages: pages.into_iter().map(|(_, _, p)| p).collect(), items_per_page: per_page };
+        let gpu_features = GpuFeatures::paged(pages, v, fw, fh).for_adapter(gpu)?;
         let p = self.config.patch as u32;
         let (hc, wc) = (2 * inputs.height / p, 2 * inputs.width / p);
         let costs = gpu.zeros("global cost volume", 4 * grid.cell_count() as u64)?;
