@@ -12,8 +12,8 @@
 // input channel, from slice (y % k)·k + x % k of input pixel (y / k, x / k).
 // Zero padding stays zero under relu_in. The residual is added before relu_out (ResNet
 // BasicBlock: relu(conv + identity); DPT residual unit: conv + x without relu_out).
-// The output is channel-first [B, Cout, H, W] or token-major [B, H·W, Cout]; the
-// residual is read in the output's layout.
+// The output is channel-first [B, Cout, H, W], and so is the residual. (The patch embeds,
+// whose output is tokens, run as patchify + matmul: layout.wgsl.)
 //
 // Packed weights: W_s as rows r = (ky·k + kx)·Cin + ci of ceil(Cout/4) vec4 (output
 // channels, zero-padded to 4), slices one after another, plus 16 vec4 of slack at the end
@@ -35,7 +35,7 @@
 //                        fly) and a TILE_K x 64 weight tile in workgroup memory, each
 //                        invocation owning an 8 x 8 register block of the 64 x 64 outputs.
 // Bindings: 0 params, 1 input [B, Cin, H, W], 2 packed weights (vec4), 3 bias [Cout],
-//           4 residual (output layout), 5 output (rw);
+//           4 residual [B, Cout, H, W], 5 output (rw);
 //           pack_weights: 6 pack params, 7 PyTorch weights, 8 packed weights (rw, vec4).
 // Absent bias / residual are bound to any buffer and not read (flags).
 
@@ -77,7 +77,6 @@ const HAS_BIAS: u32 = 1u;
 const RELU_INPUT: u32 = 2u;
 const RELU_OUTPUT: u32 = 4u;
 const HAS_RESIDUAL: u32 = 8u;
-const TOKEN_MAJOR: u32 = 16u;
 
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> input: array<f32>;
@@ -122,9 +121,6 @@ fn output_index(b: u32, oy: u32, ox: u32, slice: u32, co: u32) -> u32 {
     let y = oy * params.step + slice / params.step;
     let x = ox * params.step + slice % params.step;
     let plane = params.out_height * params.out_width;
-    if (has(TOKEN_MAJOR)) {
-        return (b * plane + y * params.out_width + x) * params.out_channels + co;
-    }
     return (b * params.out_channels + co) * plane + y * params.out_width + x;
 }
 

@@ -1,5 +1,5 @@
 // convolution_gemm_subgroups.wgsl — convolution.wgsl's conv2d (k x k, stride, zero
-// padding, the same fusions and output layouts) as an implicit GEMM on
+// padding, the same fusions) as an implicit GEMM on
 // matmul_subgroups.wgsl's 64 x 64 subgroup blocks, for CPU rasterisers whose subgroups
 // are SUBGROUP_LANES = 8 lanes (lavapipe at 256 bits), where Cin is a multiple of 4:
 //
@@ -22,7 +22,7 @@
 // W[co, 4c … 4c + 3, ky, kx] with tap = ky·k + kx (Convolution::conv2d_weights packs
 // them on the host).
 // Bindings: those of convolution.wgsl that the kernel reads, and matmul's texels:
-//   0 params, 1 input [B, Cin, H, W], 3 bias [Cout], 4 residual (output layout),
+//   0 params, 1 input [B, Cin, H, W], 3 bias [Cout], 4 residual [B, Cout, Ho, Wo],
 //   5 output (rw), 6 weight_texels. One slice, step 1: the grid is the output.
 // Dispatch: as matmul_subgroups over M = B·Ho·Wo rows and N = Cout columns: one
 // subgroup per 64x64 block, ceil(ceil(M/64)·ceil(Cout/64)·8 / 64) workgroups of 64,
@@ -118,7 +118,6 @@ fn conv2d_gemm_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_i
     // divisions per output, scalar on lavapipe: ~15% of a 1x1 convolution). Pixels past
     // M and channels past Cout are dropped.
     let plane = params.out_height * params.out_width;
-    let token_major = has(TOKEN_MAJOR);
     var quads = block_quads(a0, a1, a2, a3);
     for (var i = 0u; i < 32u; i++) {
         for (var q = 0u; q < 4u; q++) {
@@ -128,8 +127,7 @@ fn conv2d_gemm_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_i
             for (var j = 0u; j < 4u; j++) {
                 let co = col + 4u * (i % 2u) + j;
                 if (pixel < m && co < n) {
-                    let index = select((b * n + co) * plane + within, pixel * n + co, token_major);
-                    store_at(index, co, quads[i][j][q]);
+                    store_at((b * n + co) * plane + within, co, quads[i][j][q]);
                 }
             }
         }

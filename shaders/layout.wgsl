@@ -13,9 +13,17 @@
 //                     → pixel-major [count, h, w, C], each pixel's vector divided by its L2
 //                     norm over channels (a zero vector stays zero); extent = (count, C, h·w,
 //                     first). This is the layout the cost-volume kernels read.
+// patchify:           non-overlapping p x p patches of channel-first [B, C, H, W] as rows
+//                     [B·gh·gw, row]: patch (b, py, px) holds x[b, c, py·p + ky, px·p + kx]
+//                     at column (c·p + ky)·p + kx, zeros from C·p² to `row` (a multiple of
+//                     4), so that a stride-p convolution (the patch embeds) runs as the
+//                     matmul by its weight [Cout, C·p²]. Rows first .. first + R of the
+//                     patch grid, written from row 0 (chunks that fit a binding):
+//                     extent = (R, C, p, row), in_stride = (H, W, gh, gw), out_stride.x = first.
 // Bindings: 0 params, 1 input, 2 addend (strided_copy with has_addend), 3 output (rw).
 // Dispatch: one thread per output element (strided_copy: per run of COPY_RUN along j;
-//           normalise_features: per pixel), ceil(threads / 64) workgroups, folded.
+//           normalise_features: per pixel; patchify: per patch row of p values, (row,
+//           c, ky)), ceil(threads / 64) workgroups, folded.
 
 struct Params {
     extent: vec4<u32>,     // B, I, J, and has_addend (strided_copy) or first view (features)
@@ -98,5 +106,36 @@ fn normalise_features(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     let scale = select(0.0, 1.0 / norm, norm > 0.0);
     for (var c = 0u; c < channels; c++) {
         output[t * channels + c] = input[source + c * pixels] * scale;
+    }
+}
+
+@compute @workgroup_size(WORKGROUP)
+fn patchify(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
+            @builtin(num_workgroups) groups: vec3<u32>) {
+    let t = thread_index(wid, lid, groups);
+    let e = params.extent;
+    let channels = e.y;
+    let p = e.z;
+    if (t >= e.x * channels * p) {
+        return;
+    }
+    let row = t / (channels * p);
+    let c = (t / p) % channels;
+    let ky = t % p;
+    let size = params.in_stride;
+    let index = params.out_stride.x + row;
+    let b = index / (size.z * size.w);
+    let py = (index / size.w) % size.z;
+    let px = index % size.w;
+    let source = ((b * channels + c) * size.x + py * p + ky) * size.y + px * p;
+    let start = row * e.w + (c * p + ky) * p;
+    for (var kx = 0u; kx < p; kx++) {
+        output[start + kx] = input[source + kx];
+    }
+    // The last run of a row also writes the row's zero padding.
+    if (c == channels - 1u && ky == p - 1u) {
+        for (var k = channels * p * p; k < e.w; k++) {
+            output[row * e.w + k] = 0.0;
+        }
     }
 }

@@ -1,7 +1,9 @@
 //! Timings of the network's spatial kernels at the base configuration (476 x 644,
-//! 8 views; MODEL.md §3, §5): the patch embed, the ResNet stem and layer1 convolutions,
-//! the DPT head's heaviest convolutions and the stem's max pool, each reported in ms and
-//! GFLOP/s (2 FLOP per multiply-add) on whatever adapter `Gpu::new` picks.
+//! 8 views; MODEL.md §3, §5): the image and ray patch embeds as the engine runs them
+//! (patchify + matmul) and the image one as a convolution for comparison, the ResNet stem
+//! and layer1 convolutions, the DPT head's heaviest convolutions and the stem's max pool,
+//! each reported in ms and GFLOP/s (2 FLOP per multiply-add) on whatever adapter
+//! `Gpu::new` picks.
 //!
 //! Each kernel runs once to warm up (pipeline compilation, first touch of the buffers),
 //! then `REPEATS` times, each submitted alone and waited for; the best time is reported,
@@ -9,8 +11,10 @@
 
 use crate::flag;
 use s2smvs_kernels::network::convolution::{
-    conv_output_size, ConvVariant, ConvWeights, Convolution, Fusion, ImageShape, OutputLayout,
+    conv_output_size, ConvVariant, ConvWeights, Convolution, Fusion, ImageShape,
 };
+use s2smvs_kernels::network::layout::Layout;
+use s2smvs_kernels::network::matmul::{Epilogue, Matmul, MatmulShape, RowOffsets};
 use s2smvs_kernels::network::pooling::Pooling;
 use s2smvs_kernels::KernelVariants;
 use s2smvs_runtime::{Gpu, GpuError, Schedule, Tensor};
@@ -28,7 +32,6 @@ pub struct ConvCase {
     pub kernel: u32,
     pub stride: u32,
     pub padding: u32,
-    pub layout: OutputLayout,
     pub relu_input: bool,
 }
 
@@ -62,13 +65,10 @@ pub fn base_cases(views: u32) -> Vec<ConvCase> {
         kernel: 14,
         stride: 14,
         padding: 0,
-        layout: OutputLayout::ChannelFirst,
         relu_input: false,
     };
     vec![
-        ConvCase {
-            name: "patch embed 14/14 3→768 (token-major)", layout: OutputLayout::TokenMajor, ..plain
-        },
+        ConvCase { name: "patch embed 14/14 3→768 as a convolution", ..plain },
         ConvCase {
             name: "ResNet stem 7x7/2 3→64",
             out_channels: 64,
@@ -96,7 +96,6 @@ pub fn base_cases(views: u32) -> Vec<ConvCase> {
             stride: 1,
             padding: 1,
             relu_input: true,
-            ..plain
         },
         ConvCase {
             name: "DPT refinenet1 3x3 128→128 @136x184 (ReLU in)",
@@ -107,7 +106,6 @@ pub fn base_cases(views: u32) -> Vec<ConvCase> {
             stride: 1,
             padding: 1,
             relu_input: true,
-            ..plain
         },
         ConvCase {
             name: "DPT layer1_rn 3x3 96→128 @136x184",
@@ -213,8 +211,7 @@ pub fn time_conv(gpu: &Gpu, variant: ConvVariant, case: &ConvCase) -> Result<Mea
         ConvWeights::Texels(_) => format!("{variant:?}, implicit GEMM"),
         ConvWeights::Packed(_) => format!("{variant:?}"),
     };
-    let fusion =
-        Fusion { bias: Some(&bias), relu_input: case.relu_input, layout: case.layout, ..Fusion::default() };
+    let fusion = Fusion { bias: Some(&bias), relu_input: case.relu_input, ..Fusion::default() };
     let seconds = best_time(gpu, |pass| {
         for first in (0..case.input.batch).step_by(chunk as usize) {
             let shape = ImageShape { batch: chunk.min(case.input.batch - first), ..case.input };
@@ -222,6 +219,60 @@ pub fn time_conv(gpu: &Gpu, variant: ConvVariant, case: &ConvCase) -> Result<Mea
         }
     })?;
     Ok(Measurement { name: format!("{} [{kernel}]", case.name), seconds, flops: case.flops() })
+}
+
+/// Times a patch embed of `channels` → 768 over `input` with `patch` x `patch` patches as
+/// the engine runs it: patchify, then the matmul by the convolution's weight.
+pub fn time_patch_embed(
+    gpu: &Gpu,
+    input: ImageShape,
+    channels: u32,
+    patch: u32,
+) -> Result<Measurement, GpuError> {
+    let (layout, matmul) = (Layout::new(gpu)?, Matmul::new(gpu)?);
+    let dim = 768;
+    let rows = input.batch * (input.height / patch) * (input.width / patch);
+    let row = Layout::patch_row(channels, patch);
+    let image = filled(gpu, "images", input.pixels() * channels as u64, 1.0)?;
+    let patches = gpu.zeros("patch rows", rows as u64 * row as u64 * 4)?;
+    let weight = matmul.upload_weight(
+        gpu,
+        "weight",
+        &values((dim * row) as u64, 1.0 / (row as f32).sqrt()),
+        dim,
+        row,
+    )?;
+    let bias = filled(gpu, "bias", dim as u64, 1.0)?;
+    let tokens = gpu.zeros("tokens", rows as u64 * dim as u64 * 4)?;
+    let shape = MatmulShape { rows, inner: row, cols: dim };
+    let mut failed = None;
+    let seconds = best_time(gpu, |pass| {
+        layout.patchify(gpu, pass, &image, input, channels, patch, 0..rows, &patches);
+        let whole = RowOffsets::default();
+        if let Err(e) = matmul.encode_at(
+            gpu,
+            pass,
+            shape,
+            whole,
+            &patches,
+            &weight,
+            Some(&bias),
+            Epilogue::Store,
+            &tokens,
+        ) {
+            failed = Some(e);
+        }
+    })?;
+    if let Some(e) = failed {
+        return Err(GpuError::Validation { stage: "patch embed".into(), message: e.to_string() });
+    }
+    // The convolution's multiply-adds, not the padded row's.
+    let flops = 2.0 * rows as f64 * (channels * patch * patch) as f64 * dim as f64;
+    let name = format!(
+        "patch embed {patch}/{patch} {channels}→{dim} @{}x{} as patchify + matmul",
+        input.height, input.width
+    );
+    Ok(Measurement { name, seconds, flops })
 }
 
 /// Times the stem's 3x3 / 2 max pool over `[views, 64, 238, 322]`.
@@ -249,7 +300,14 @@ pub fn measure(gpu: &Gpu, views: u32, both_variants: bool) -> Result<Vec<Measure
     if both_variants {
         variants.extend(ConvVariant::running(gpu).into_iter().filter(|v| *v != chosen));
     }
-    let mut out = Vec::new();
+    // The image, ray and cost embeds (T = 128 hypotheses over the 2x-patch-grid volumes).
+    let image = ImageShape { batch: views, height: 476, width: 644 };
+    let volumes = ImageShape { batch: views, height: 68, width: 92 };
+    let mut out = vec![
+        time_patch_embed(gpu, image, 3, 14)?,
+        time_patch_embed(gpu, image, 6, 14)?,
+        time_patch_embed(gpu, volumes, 128, 2)?,
+    ];
     for case in base_cases(views) {
         for variant in &variants {
             out.push(time_conv(gpu, *variant, &case)?);

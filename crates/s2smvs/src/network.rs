@@ -31,7 +31,7 @@ use s2smvs_kernels::frustum_bounds::{FrustumBounds, FrustumParams};
 use s2smvs_kernels::global_cost_volume::{GpuFeatures, MultiViewCost, FEATURE_PAGES};
 use s2smvs_kernels::network::attention::{Attention as FusedAttention, AttentionShape};
 use s2smvs_kernels::network::convolution::{
-    conv_output_size, Convolution, Fusion, ImageShape, OutputLayout, PackedWeights,
+    conv_output_size, Convolution, Fusion, ImageShape, PackedWeights,
 };
 use s2smvs_kernels::network::elementwise::{Elementwise, OutputMaps};
 use s2smvs_kernels::network::layout::{Layout, Strides, TokenShape};
@@ -261,7 +261,6 @@ impl Conv {
             relu_input,
             relu_output,
             residual: residual.map(|r| &r.tensor),
-            layout: OutputLayout::ChannelFirst,
         };
         k.conv.conv2d(
             gpu,
@@ -276,24 +275,55 @@ impl Conv {
         );
         Ok(out)
     }
+}
 
-    /// Patch embedding: the conv with token-major output `[B, Ho·Wo, Cout]`.
-    pub fn embed(&self, gpu: &Gpu, k: &Kernels, pass: &mut Pass<'_>, x: &Maps) -> Result<Tokens, GpuError> {
-        let (h, w) = self.out_size(x.height, x.width);
-        let out = Tokens::output(gpu, "embedded tokens", x.batch, h * w, self.weights.out_channels)?;
-        let fusion =
-            Fusion { bias: self.bias.as_ref(), layout: OutputLayout::TokenMajor, ..Fusion::default() };
-        k.conv.conv2d(
-            gpu,
-            pass,
-            &self.weights,
-            &x.tensor,
-            x.shape(),
-            self.stride,
-            self.padding,
-            &fusion,
-            &out.tensor,
-        );
+/// A patch embed (a stride-p `p x p` convolution, no padding) as what it is on
+/// non-overlapping patches: [`Layout::patchify`], then the matmul by the convolution's
+/// weight. The matmul reads each patch as one contiguous row, where the convolution
+/// kernels gather its 3 or 6 channels a tap at a time: on lavapipe the 3-channel embed at
+/// 8 views ran at 54.6 GFLOP/s so, against 22.7 as conv2d_subgroups (`cargo xtask
+/// bench-spatial`).
+pub struct PatchEmbed {
+    pub linear: Linear,
+    pub channels: u32,
+    pub patch: u32,
+}
+
+impl PatchEmbed {
+    pub fn new(gpu: &Gpu, k: &Kernels, name: &str, c: &host::Conv2d) -> Result<PatchEmbed, GpuError> {
+        let [_, channels, patch, _]: [usize; 4] = c.weight.dims();
+        Ok(PatchEmbed {
+            linear: Linear::patchwise(gpu, k, name, c)?,
+            channels: channels as u32,
+            patch: patch as u32,
+        })
+    }
+
+    /// The patch grid over an `h x w` input: sides past the last whole patch drop.
+    pub fn out_size(&self, h: u32, w: u32) -> (u32, u32) {
+        (h / self.patch, w / self.patch)
+    }
+
+    /// `[B, C, H, W]` → tokens `[B, (H/p)·(W/p), Cout]`, a chunk of patch rows at a time
+    /// (the rows hold as many values as the input, which may fill a binding).
+    pub fn forward(
+        &self,
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        x: &Maps,
+    ) -> Result<Tokens, EngineError> {
+        assert_eq!(x.channels, self.channels, "patch embed input channels");
+        let (gh, gw) = self.out_size(x.height, x.width);
+        let out = Tokens::output(gpu, "embedded tokens", x.batch, gh * gw, self.linear.out_features)?;
+        let ranges = chunks(gpu, "patch row", x.batch * gh * gw, 4 * self.linear.in_features as u64)?;
+        let patches = gpu.scratch("patch rows", 4 * longest(&ranges) * self.linear.in_features as u64)?;
+        for r in ranges {
+            let (first, n) = (r.start, r.len() as u32);
+            k.layout.patchify(gpu, pass, &x.tensor, x.shape(), self.channels, self.patch, r, &patches);
+            let at = RowOffsets { x: 0, y: first };
+            self.linear.encode(gpu, k, pass, n, at, &patches, Epilogue::Store, &out.tensor)?;
+        }
         Ok(out)
     }
 }
@@ -391,6 +421,25 @@ impl Linear {
             weight: k.matmul.upload_weight(gpu, name, &c.weight.data, outputs as u32, inputs as u32)?,
             bias: c.bias.as_ref().map(|b| gpu.upload(&format!("{name}.bias"), &b.data)).transpose()?,
             in_features: inputs as u32,
+            out_features: outputs as u32,
+        })
+    }
+
+    /// A stride-p `p x p` convolution as the Linear layer it is on [`Layout::patchify`]'s
+    /// rows: its weight `[Cout, Cin, p, p]` is a Linear weight `[Cout, Cin·p²]` as it lies
+    /// in memory, here with zero columns up to the rows' whole vec4.
+    pub fn patchwise(gpu: &Gpu, k: &Kernels, name: &str, c: &host::Conv2d) -> Result<Linear, GpuError> {
+        let [outputs, channels, kh, kw]: [usize; 4] = c.weight.dims();
+        assert!(kh == kw && c.stride == kh && c.padding == 0, "{name}: not a patch embed");
+        let inputs = channels * kh * kw;
+        let row = Layout::patch_row(channels as u32, kh as u32) as usize;
+        let padding = std::iter::repeat_n(0.0, row - inputs);
+        let weight: Vec<f32> =
+            c.weight.data.chunks(inputs).flat_map(|r| r.iter().copied().chain(padding.clone())).collect();
+        Ok(Linear {
+            weight: k.matmul.upload_weight(gpu, name, &weight, outputs as u32, row as u32)?,
+            bias: c.bias.as_ref().map(|b| gpu.upload(&format!("{name}.bias"), &b.data)).transpose()?,
+            in_features: row as u32,
             out_features: outputs as u32,
         })
     }
@@ -690,7 +739,7 @@ impl Block {
 
 /// The DINOv2 encoder (MODEL.md §5.1).
 pub struct Encoder {
-    pub patch_embed: Conv,
+    pub patch_embed: PatchEmbed,
     pub cls_token: Tensor,
     pub pos_embed: Tensor,
     pub pos_grid: u32,
@@ -700,9 +749,9 @@ pub struct Encoder {
 }
 
 impl Encoder {
-    pub fn new(gpu: &Gpu, k: &Kernels, pass: &mut Pass<'_>, e: &host::Encoder) -> Result<Encoder, GpuError> {
+    pub fn new(gpu: &Gpu, k: &Kernels, e: &host::Encoder) -> Result<Encoder, GpuError> {
         Ok(Encoder {
-            patch_embed: Conv::new(gpu, k, pass, "encoder.patch_embed.proj", &e.patch_embed)?,
+            patch_embed: PatchEmbed::new(gpu, k, "encoder.patch_embed.proj", &e.patch_embed)?,
             cls_token: upload(gpu, "encoder.cls_token", &e.cls_token)?,
             pos_embed: upload(gpu, "encoder.pos_embed", &e.pos_embed)?,
             pos_grid: e.pos_grid as u32,
@@ -726,7 +775,7 @@ impl Encoder {
         pass: &mut Pass<'_>,
         images: &Maps,
     ) -> Result<Tokens, GpuError> {
-        let patches = self.patch_embed.embed(gpu, k, pass, images)?;
+        let patches = self.patch_embed.forward(gpu, k, pass, images).map_err(gpu_error)?;
         let (gh, gw) = self.patch_embed.out_size(images.height, images.width);
         let c = self.dim;
         let pos = gpu.scratch("resized pos_embed", 4 * (1 + (gh * gw) as u64) * c as u64)?;
@@ -1196,9 +1245,9 @@ pub struct NetworkGpu {
     pub config: Config,
     pub encoder: Encoder,
     pub matcher: Matcher,
-    pub ray_embed: Conv,
+    pub ray_embed: PatchEmbed,
     pub ray_merge: Mlp,
-    pub cost_embed: Conv,
+    pub cost_embed: PatchEmbed,
     pub cost_merge: Mlp,
     pub trunk: Trunk,
     pub head: Head,
@@ -1259,11 +1308,11 @@ impl NetworkGpu {
         let (encoder, matcher, ray_embed, ray_merge, cost_embed, cost_merge, trunk, head) =
             schedule.stage("upload weights", |pass| {
                 Ok((
-                    Encoder::new(gpu, k, pass, &model.encoder)?,
+                    Encoder::new(gpu, k, &model.encoder)?,
                     Matcher::new(gpu, k, pass, &model.matcher)?,
-                    Conv::new(gpu, k, pass, "ray_embed.proj", &model.ray_embed)?,
+                    PatchEmbed::new(gpu, k, "ray_embed.proj", &model.ray_embed)?,
                     Mlp::new(gpu, k, "ray_merge", &model.ray_merge)?,
-                    Conv::new(gpu, k, pass, "cost_embed.proj", &model.cost_embed)?,
+                    PatchEmbed::new(gpu, k, "cost_embed.proj", &model.cost_embed)?,
                     Mlp::new(gpu, k, "cost_merge", &model.cost_merge)?,
                     Trunk::new(gpu, k, &model.trunk)?,
                     Head::new(gpu, k, pass, &model.head)?,
@@ -1500,14 +1549,14 @@ impl NetworkGpu {
         &self,
         schedule: &mut Schedule<'_>,
         stage: &str,
-        (embed, merge): (&Conv, &Mlp),
+        (embed, merge): (&PatchEmbed, &Mlp),
         tokens: &Tokens,
         maps: &Maps,
     ) -> Result<Tokens, EngineError> {
         let gpu = schedule.gpu();
         let k = &self.kernels;
         Ok(schedule.stage(stage, |pass| {
-            let embedded = embed.embed(gpu, k, pass, maps)?;
+            let embedded = embed.forward(gpu, k, pass, maps).map_err(gpu_error)?;
             merge.merge(gpu, k, pass, tokens, &embedded).map_err(gpu_error)
         })?)
     }

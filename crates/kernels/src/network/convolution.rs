@@ -1,6 +1,6 @@
 //! Convolutions of the network (`shaders/convolution.wgsl`): k x k conv2d with stride,
-//! zero padding and fused bias / input ReLU / residual / output ReLU / token-major
-//! output, and the kernel = stride transposed convolutions of the DPT head.
+//! zero padding and fused bias / input ReLU / residual / output ReLU over channel-first
+//! tensors, and the kernel = stride transposed convolutions of the DPT head.
 //!
 //! Weights are packed once at load ([`Convolution::conv2d_weights`],
 //! [`Convolution::pack_conv_transpose2d`] from PyTorch layouts) into the GEMM layout
@@ -31,7 +31,6 @@ const HAS_BIAS: u32 = 1;
 const RELU_INPUT: u32 = 2;
 const RELU_OUTPUT: u32 = 4;
 const HAS_RESIDUAL: u32 = 8;
-const TOKEN_MAJOR: u32 = 16;
 
 /// The WGSL `Params` of the convolution entry points.
 #[repr(C)]
@@ -83,8 +82,9 @@ pub enum ConvVariant {
     /// subgroup load two vec4 each of and broadcast: CPU rasterisers with subgroups.
     /// Where Cin is a multiple of 4 (and the weights fit a texture) the convolution runs
     /// instead as an implicit GEMM on the subgroup matmul's blocks with texel weights
-    /// (convolution_gemm_subgroups.wgsl). With 3 or 6 channels (the patch embeds, the
-    /// stem) quads padded with zero channels were no faster than conv2d_subgroups.
+    /// (convolution_gemm_subgroups.wgsl). With 3 channels (the stem) quads padded with
+    /// zero channels were no faster than conv2d_subgroups. (The patch embeds run as
+    /// patchify + matmul, not here.)
     Subgroups,
 }
 
@@ -148,16 +148,6 @@ pub fn conv_output_size(n: u32, kernel: u32, stride: u32, padding: u32) -> u32 {
     (n + 2 * padding - kernel) / stride + 1
 }
 
-/// How the output is laid out.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum OutputLayout {
-    /// `[B, Cout, H, W]`.
-    #[default]
-    ChannelFirst,
-    /// `[B, H·W, Cout]`: tokens, as the transformer reads them (patch embeds).
-    TokenMajor,
-}
-
 /// What a convolution fuses around its sum: `relu_output(sum(relu_input(x)) + bias + residual)`.
 #[derive(Clone, Copy, Default)]
 pub struct Fusion<'a> {
@@ -165,9 +155,8 @@ pub struct Fusion<'a> {
     pub bias: Option<&'a Tensor>,
     pub relu_input: bool,
     pub relu_output: bool,
-    /// In the output's shape and layout; added before `relu_output`. Not the output itself.
+    /// In the output's shape; added before `relu_output`. Not the output itself.
     pub residual: Option<&'a Tensor>,
-    pub layout: OutputLayout,
 }
 
 /// Where a convolution's packed weights live.
@@ -464,8 +453,7 @@ impl Convolution {
         p.flags = flag(fusion.bias.is_some(), HAS_BIAS)
             | flag(fusion.relu_input, RELU_INPUT)
             | flag(fusion.relu_output, RELU_OUTPUT)
-            | flag(fusion.residual.is_some(), HAS_RESIDUAL)
-            | flag(fusion.layout == OutputLayout::TokenMajor, TOKEN_MAJOR);
+            | flag(fusion.residual.is_some(), HAS_RESIDUAL);
         let params = gpu.uniform("conv2d", &p);
         let (shader, entry, threads, weight) = match &weights.weights {
             ConvWeights::Packed(t) => (
@@ -500,7 +488,7 @@ mod tests {
     use crate::network::layout::tests::random_tensor;
     use crate::test_scenes::{self, assert_close, run};
     use s2smvs_network::Tensor as HostTensor;
-    use s2smvs_reference::network::{add, conv2d, conv_transpose2d, image_to_tokens, relu};
+    use s2smvs_reference::network::{add, conv2d, conv_transpose2d, relu};
 
     /// Every variant this device runs (Subgroups on lavapipe, where CI runs).
     fn variants() -> Vec<ConvVariant> {
@@ -523,7 +511,6 @@ mod tests {
         relu_input: bool,
         relu_output: bool,
         residual: bool,
-        layout: OutputLayout,
     }
 
     const PLAIN: Case = Case {
@@ -539,7 +526,6 @@ mod tests {
         relu_input: false,
         relu_output: false,
         residual: false,
-        layout: OutputLayout::ChannelFirst,
     };
 
     /// The shapes the network uses, shrunk to sizes that cross every block boundary:
@@ -603,7 +589,7 @@ mod tests {
                 bias: true,
                 ..PLAIN
             },
-            // Patch embeds 14/14 and 2/2, written token-major.
+            // Stride = kernel, 14/14 and 2/2 (the shapes of the patch embeds).
             Case {
                 batch: 2,
                 cin: 3,
@@ -613,7 +599,6 @@ mod tests {
                 kernel: 14,
                 stride: 14,
                 bias: true,
-                layout: OutputLayout::TokenMajor,
                 ..PLAIN
             },
             Case {
@@ -626,7 +611,6 @@ mod tests {
                 stride: 2,
                 bias: true,
                 residual: true,
-                layout: OutputLayout::TokenMajor,
                 ..PLAIN
             },
             // Cin a multiple of 4: the implicit GEMM where the variant has it. 297 pixels
@@ -670,7 +654,7 @@ mod tests {
                 bias: true,
                 ..PLAIN
             },
-            // The head's proj (1x1, 80 outputs) and the cost embed (2/2, token-major).
+            // The head's proj (1x1, 80 outputs) and a 2/2 over 16 channels (the implicit GEMM).
             Case { batch: 3, cin: 20, cout: 80, height: 7, width: 13, bias: true, ..PLAIN },
             Case {
                 batch: 3,
@@ -682,7 +666,6 @@ mod tests {
                 stride: 2,
                 bias: true,
                 residual: true,
-                layout: OutputLayout::TokenMajor,
                 ..PLAIN
             },
         ]
@@ -697,9 +680,6 @@ mod tests {
     ) -> HostTensor {
         let x = if case.relu_input { relu(x) } else { x.clone() };
         let mut y = conv2d(&x, w, b, case.stride, case.padding);
-        if case.layout == OutputLayout::TokenMajor {
-            y = image_to_tokens(&y);
-        }
         if let Some(r) = r {
             y = add(&y, r);
         }
@@ -727,13 +707,9 @@ mod tests {
                 let b = case.bias.then(|| random_tensor(&[case.cout], seed + 2, 1.0));
                 let out_h = (case.height + 2 * case.padding - case.kernel) / case.stride + 1;
                 let out_w = (case.width + 2 * case.padding - case.kernel) / case.stride + 1;
-                let r = case.residual.then(|| {
-                    let shape = match case.layout {
-                        OutputLayout::ChannelFirst => vec![case.batch, case.cout, out_h, out_w],
-                        OutputLayout::TokenMajor => vec![case.batch, out_h * out_w, case.cout],
-                    };
-                    random_tensor(&shape, seed + 3, 1.0)
-                });
+                let r = case
+                    .residual
+                    .then(|| random_tensor(&[case.batch, case.cout, out_h, out_w], seed + 3, 1.0));
                 let want = expected(case, &x, &w, b.as_ref(), r.as_ref());
 
                 let input = gpu.upload("x", &x.data).unwrap();
@@ -749,7 +725,6 @@ mod tests {
                     relu_input: case.relu_input,
                     relu_output: case.relu_output,
                     residual: residual.as_ref(),
-                    layout: case.layout,
                 };
                 // Both weight forms: the variant's own (the implicit GEMM's texels for
                 // Subgroups) and convolution.wgsl's packed one (which Subgroups runs with

@@ -1,8 +1,10 @@
 //! The network's data movements and input normalisations (`shaders/layout.wgsl`):
 //! token ↔ channel-first transposes, channel concatenation, cls token drop / prepend
 //! (with the position embedding added), ImageNet image normalisation, and the matcher
-//! features' L2 normalisation into the pixel-major layout of the cost-volume kernels.
-//! All but the normalisations are one strided copy ([`Layout::strided_copy`]).
+//! features' L2 normalisation into the pixel-major layout of the cost-volume kernels,
+//! and the patches of the patch embeds as matmul rows ([`Layout::patchify`]). The
+//! transposes, concatenations and cls moves are one strided copy
+//! ([`Layout::strided_copy`]).
 
 use crate::network::convolution::ImageShape;
 use crate::Shader;
@@ -63,7 +65,11 @@ pub struct Layout {
 impl Layout {
     pub fn new(gpu: &Gpu) -> Result<Self, s2smvs_runtime::GpuError> {
         Ok(Layout {
-            shader: Shader::new(gpu, FILE, &["strided_copy", "normalise_images", "normalise_features"])?,
+            shader: Shader::new(
+                gpu,
+                FILE,
+                &["strided_copy", "normalise_images", "normalise_features", "patchify"],
+            )?,
         })
     }
 
@@ -259,13 +265,60 @@ impl Layout {
     }
 }
 
+impl Layout {
+    /// The length of a [`Layout::patchify`] row of `channels` x `patch`²: that count,
+    /// rounded up to whole vec4 (the matmul's K).
+    pub fn patch_row(channels: u32, patch: u32) -> u32 {
+        (channels * patch * patch).next_multiple_of(4)
+    }
+
+    /// Non-overlapping `patch` x `patch` patches of `input [B, C, H, W]` (`shape`, C =
+    /// `channels`) as rows of `patch_row`: patch (b, py, px) is row `(b·gh + py)·gw + px`
+    /// of the `B·gh·gw` (gh = H/p, gw = W/p) and holds `x[b, c, py·p + ky, px·p + kx]` at
+    /// column `(c·p + ky)·p + kx`, zeros after `C·p²`. Sides past the last whole patch are
+    /// dropped, as a stride-p convolution drops them. Writes the rows `patches` from row 0
+    /// of `output`: a chunk that fits a binding.
+    #[allow(clippy::too_many_arguments)]
+    pub fn patchify(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        input: &Tensor,
+        shape: ImageShape,
+        channels: u32,
+        patch: u32,
+        patches: std::ops::Range<u32>,
+        output: &Tensor,
+    ) {
+        let (gh, gw) = (shape.height / patch, shape.width / patch);
+        assert!(patches.end <= shape.batch * gh * gw, "patch rows {patches:?} of {}", shape.batch * gh * gw);
+        let rows = patches.len() as u32;
+        let row = Self::patch_row(channels, patch);
+        assert!(
+            output.bytes >= rows as u64 * row as u64 * 4,
+            "{}: {} bytes for {rows} patch rows of {row}",
+            output.name,
+            output.bytes
+        );
+        let p = LayoutParams {
+            extent: [rows, channels, patch, row],
+            out_stride: [patches.start, 0, 0, 0],
+            in_stride: [shape.height, shape.width, gh, gw],
+            add_stride: [0; 4],
+        };
+        let params = gpu.uniform("patchify", &p);
+        let bindings = [(0, params.as_entire_binding()), (1, input.binding()), (3, output.binding())];
+        self.shader.dispatch(gpu, pass, "patchify", &bindings, rows as u64 * channels as u64 * patch as u64);
+    }
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
     use crate::test_scenes::{self, assert_close, run};
     use s2smvs_network::{SplitMix64, Tensor as HostTensor};
     use s2smvs_reference::network::{
-        concat_last, image_to_tokens, matching_features, normalise_images, tokens_to_image,
+        concat_last, image_to_tokens, matching_features, normalise_images, patchify, tokens_to_image,
     };
 
     /// Uniform values in `[−scale, scale)`, reproducible from `seed`.
@@ -395,5 +448,41 @@ pub(crate) mod tests {
         assert_close("features", &got, want_page, 1e-6, 1e-6);
         let zero = ((2 * w + 3) * c)..((2 * w + 4) * c);
         assert!(got[zero].iter().all(|x| *x == 0.0), "a zero vector stays zero");
+    }
+
+    #[test]
+    fn patches_match_the_reference() {
+        let gpu = test_scenes::gpu();
+        let layout = Layout::new(gpu).unwrap();
+        // The patch embeds' own shapes, small: 3 and 6 channels at 14 x 14 (K = 588 and
+        // 1176, whole vec4) over sides with remainders, and 2 x 2 patches of 16 channels;
+        // then 5 channels of 3 x 3 patches, K = 45 padded to 48. Each runs 504 to 1440
+        // threads: 8 or more workgroups of 64.
+        for (b, c, h, w, p) in [(2, 3, 30, 45, 14), (2, 6, 28, 28, 14), (3, 16, 10, 6, 2), (3, 5, 10, 13, 3)]
+        {
+            let x = random_tensor(&[b, c, h, w], 8 + p as u64, 1.0);
+            let row = Layout::patch_row(c as u32, p as u32) as usize;
+            let want = patchify(&x, p, row);
+            let input = gpu.upload("image", &x.data).unwrap();
+            // Filled with NaN first, so that the padding is seen to be written.
+            let output = gpu.upload("patches", &vec![f32::NAN; want.numel()]).unwrap();
+            let shape = ImageShape { batch: b as u32, height: h as u32, width: w as u32 };
+            let all = want.numel() / row;
+            // And a chunk from the middle: rows 5 .. all − 2, from row 0.
+            let chunk = gpu.upload("chunk", &vec![f32::NAN; (all - 7) * row]).unwrap();
+            run(gpu, |pass| {
+                layout.patchify(gpu, pass, &input, shape, c as u32, p as u32, 0..all as u32, &output);
+                layout.patchify(gpu, pass, &input, shape, c as u32, p as u32, 5..all as u32 - 2, &chunk);
+            });
+            // Pure data movement: exact.
+            let what = format!("{c} channels, {p} x {p} patches of {h} x {w}");
+            assert_eq!(read(gpu, &output), want.data, "{what}");
+            assert_eq!(
+                read(gpu, &chunk),
+                want.data[5 * row..(all - 2) * row],
+                "{what}, rows 5 .. {}",
+                all - 2
+            );
+        }
     }
 }

@@ -14,8 +14,8 @@ mod ops;
 pub use attention::{attention, block, mlp, rope_2d, scaled_dot_product_attention, PatchGrid};
 pub use ops::{
     add, concat_last, conv2d, conv_transpose2d, cubic_weights, dot, erf, erfc, gelu, gelu_erf,
-    image_to_tokens, layer_norm, linear, max_pool2d, multiply_adds, pixel_shuffle, relu, resize_bicubic,
-    resize_bicubic_pos_embed, resize_bilinear, softmax, tokens_to_image,
+    image_to_tokens, layer_norm, linear, max_pool2d, multiply_adds, patchify, pixel_shuffle, relu,
+    resize_bicubic, resize_bicubic_pos_embed, resize_bilinear, softmax, tokens_to_image,
 };
 
 use crate::cost_volume::{global_cost_volume, values_f32, view_volumes};

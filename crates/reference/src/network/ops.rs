@@ -212,6 +212,34 @@ pub fn image_to_tokens(x: &Tensor) -> Tensor {
     Tensor::new([b, hw, c], out)
 }
 
+/// Non-overlapping `p x p` patches of `[B, C, H, W]` as rows `[B, (H/p)·(W/p), row]`:
+/// patch (py, px) holds `x[b, c, py·p + ky, px·p + kx]` at column `(c·p + ky)·p + kx`
+/// and zeros from `C·p²` up to `row` (≥ `C·p²`); sides past the last whole patch are
+/// dropped, as a stride-p convolution drops them. A stride-p `p x p` convolution is this
+/// times its weight `[Cout, C·p²]` (`unfold` in PyTorch's terms).
+pub fn patchify(x: &Tensor, p: usize, row: usize) -> Tensor {
+    let [b, c, h, w] = x.dims();
+    let (gh, gw) = (h / p, w / p);
+    assert!(row >= c * p * p, "patchify: rows of {row} hold fewer than {c}·{p}² values");
+    let mut out = vec![0.0f32; b * gh * gw * row];
+    for bi in 0..b {
+        for py in 0..gh {
+            for px in 0..gw {
+                let at = ((bi * gh + py) * gw + px) * row;
+                for ci in 0..c {
+                    for ky in 0..p {
+                        for kx in 0..p {
+                            out[at + (ci * p + ky) * p + kx] =
+                                x.data[((bi * c + ci) * h + py * p + ky) * w + px * p + kx];
+                        }
+                    }
+                }
+            }
+        }
+    }
+    Tensor::new([b, gh * gw, row], out)
+}
+
 /// `[B, H·W, C]` → `[B, C, H, W]` (`permute(0, 2, 1).reshape(B, C, H, W)`).
 pub fn tokens_to_image(x: &Tensor, h: usize, w: usize) -> Tensor {
     let [b, n, c] = x.dims();
@@ -524,6 +552,28 @@ mod tests {
         let s = (2.0f64 / 3.0).sqrt();
         for (a, e) in y.data.iter().zip([-1.0 / s, 0.0, 1.0 / s + 1.0, -1.0 / s, 0.0, 1.0 / s + 1.0]) {
             assert!((*a as f64 - e).abs() < 1e-6, "{y:?}");
+        }
+    }
+
+    #[test]
+    fn a_stride_p_convolution_is_a_linear_layer_on_patches() {
+        // 3 channels, 5 x 5 patches (K = 75, padded to 76), sides 17 x 11 with remainders
+        // the convolution drops.
+        let x = t(&[2, 3, 17, 11], |i| ((i * 13) % 17) as f32 * 0.125 - 1.0);
+        let w = t(&[4, 3, 5, 5], |i| ((i * 7) % 9) as f32 * 0.25 - 1.0);
+        let b = Tensor::new([4], vec![0.5, -0.25, 0.0, 1.0]);
+        let conv = image_to_tokens(&conv2d(&x, &w, Some(&b), 5, 0));
+        let rows = patchify(&x, 5, 76);
+        assert_eq!(rows.shape, vec![2, 3 * 2, 76]);
+        assert!(rows.data.chunks(76).all(|r| r[75] == 0.0), "the padding column is zero");
+        let padded = Tensor::new(
+            [4, 76],
+            w.data.chunks(75).flat_map(|r| r.iter().copied().chain([9.0])).collect::<Vec<_>>(),
+        );
+        let y = linear(&rows, &padded, Some(&b));
+        assert_eq!(y.shape, conv.shape);
+        for (a, e) in y.data.iter().zip(&conv.data) {
+            assert!(close(*a as f64, *e as f64, 1e-6), "{a} vs {e}");
         }
     }
 
