@@ -690,25 +690,9 @@ impl Block {
         Ok(())
     }
 
-    /// The whole block on `x` (left unchanged) as a new tensor: attention within
-    /// `groups` equal sequences (the views for the frame block, 1 for the global block),
-    /// RoPE over the patch grid when given.
-    pub fn forward(
-        &self,
-        gpu: &Gpu,
-        k: &Kernels,
-        pass: &mut Pass<'_>,
-        x: &Tokens,
-        groups: u32,
-        rope: Option<(u32, u32)>,
-    ) -> Result<Tokens, EngineError> {
-        let s = x.shape;
-        let out = Tokens::output(gpu, "block out", s.batch, s.tokens, s.channels)?;
-        self.forward_into(gpu, k, pass, x, &out, groups, rope)?;
-        Ok(out)
-    }
-
-    /// [`Block::forward`] into `out`, a tensor of `x`'s shape.
+    /// The whole block on `x` (left unchanged) into `out`, a tensor of `x`'s shape:
+    /// attention within `groups` equal sequences (the views for the frame block, 1 for
+    /// the global block), RoPE over the patch grid when given.
     #[allow(clippy::too_many_arguments)]
     pub fn forward_into(
         &self,
@@ -720,9 +704,24 @@ impl Block {
         groups: u32,
         rope: Option<(u32, u32)>,
     ) -> Result<(), EngineError> {
+        k.layout.copy(gpu, pass, &x.tensor, 0, &out.tensor, 0, x.shape.count() as u32);
+        self.forward_in_place(gpu, k, pass, out, groups, rope)
+    }
+
+    /// [`Block::forward_into`] with `x` as its residual stream: `x` becomes the block's output
+    /// (the encoder's blocks, whose inputs nothing reads again: a copy of the stream per
+    /// block saved).
+    pub fn forward_in_place(
+        &self,
+        gpu: &Gpu,
+        k: &Kernels,
+        pass: &mut Pass<'_>,
+        x: &Tokens,
+        groups: u32,
+        rope: Option<(u32, u32)>,
+    ) -> Result<(), EngineError> {
         let s = x.shape;
-        k.layout.copy(gpu, pass, &x.tensor, 0, &out.tensor, 0, s.count() as u32);
-        let h = self.norm1.forward(gpu, k, pass, out)?;
+        let h = self.norm1.forward(gpu, k, pass, x)?;
         let [q, key, value] = self.attn.qkv_normed(gpu, k, pass, &h, rope)?;
         let attended = Tokens::output(gpu, "attention out", s.batch, s.tokens, s.channels)?;
         let rows = s.batch * s.tokens;
@@ -732,8 +731,8 @@ impl Block {
             .map_err(|e| shape_error("attention", e))?;
         let residual = Epilogue::Residual { gamma: Some(&self.ls1) };
         let whole = RowOffsets::default();
-        self.attn.proj.encode(gpu, k, pass, rows, whole, &attended.tensor, residual, &out.tensor)?;
-        self.mlp_residual(gpu, k, pass, out)
+        self.attn.proj.encode(gpu, k, pass, rows, whole, &attended.tensor, residual, &x.tensor)?;
+        self.mlp_residual(gpu, k, pass, x)
     }
 }
 
@@ -1609,10 +1608,10 @@ impl NetworkGpu {
     pub fn encoder(&self, schedule: &mut Schedule<'_>, inputs: &Inputs) -> Result<Tokens, EngineError> {
         let gpu = schedule.gpu();
         let k = &self.kernels;
-        let mut x = self.encoder_embedding(schedule, inputs)?;
+        let x = self.encoder_embedding(schedule, inputs)?;
         for b in &self.encoder.blocks {
-            x = schedule.stage("encoder", |pass| {
-                b.forward(gpu, k, pass, &x, inputs.views, None).map_err(gpu_error)
+            schedule.stage("encoder", |pass| {
+                b.forward_in_place(gpu, k, pass, &x, inputs.views, None).map_err(gpu_error)
             })?;
         }
         Ok(schedule.stage("encoder", |pass| self.encoder.finish(gpu, k, pass, &x).map_err(gpu_error))?)
