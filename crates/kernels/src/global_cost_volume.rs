@@ -6,7 +6,7 @@ use bytemuck::{Pod, Zeroable};
 use s2smvs_geometry::GlobalGrid;
 use s2smvs_runtime::{Gpu, GpuError, KernelProfile, PagedTensor, Tensor, Texels};
 
-/// vec4 per feature vector of 64 channels.
+/// vec4 per feature vector of 64 channels (global_cost_volume.wgsl's VEC4S).
 const VEC4S: u32 = 16;
 
 /// Feature bindings the shader has: all views must fit in this many pages.

@@ -173,8 +173,9 @@ impl Tensor {
     }
 }
 
-/// A named read-only 2D texture of rgba32float texels (4 f32 each), `height` rows of
-/// `width` texels: data that kernels fetch with `textureLoad`. On lavapipe a texel fetch
+/// A named read-only 2D texture (or texture array: [`Gpu::texel_array_from_pages`]) of
+/// rgba32float texels (4 f32 each), `height` rows of `width` texels (per layer): data
+/// that kernels fetch with `textureLoad`. On lavapipe a texel fetch
 /// is one vector load per lane, where a storage-buffer load of the same vec4 is a loop
 /// over the lanes with a bounds check per component.
 pub struct Texels {
@@ -182,8 +183,6 @@ pub struct Texels {
     pub view: wgpu::TextureView,
     pub width: u32,
     pub height: u32,
-    /// Layers of a texture array (its view is a 2D array); 0 for a plain 2D texture.
-    pub layers: u32,
     pub bytes: u64,
     pub name: String,
     tracker: Arc<MemoryTracker>,
@@ -360,7 +359,6 @@ impl Gpu {
             view,
             width,
             height,
-            layers: 0,
             bytes,
             name: name.to_string(),
             tracker: self.memory.clone(),
@@ -444,7 +442,6 @@ impl Gpu {
             view,
             width,
             height,
-            layers,
             bytes,
             name: name.to_string(),
             tracker: self.memory.clone(),
