@@ -53,25 +53,32 @@ impl GpuFeatures {
 
     /// These features in the store the cost kernels read fastest on this adapter:
     /// texels on a CPU rasteriser where the texture array fits the device, the pages
-    /// otherwise. The copy into texels is submitted here; the pages are released once
-    /// it has run.
+    /// otherwise.
     pub fn for_adapter(self, gpu: &Gpu) -> Result<GpuFeatures, GpuError> {
-        let texel_width = self.width * VEC4S;
+        if gpu.profile() == KernelProfile::Cpu
+            && gpu.texel_layers_fit(self.width * VEC4S, self.height, self.views)
+        {
+            self.into_texels(gpu)
+        } else {
+            Ok(self)
+        }
+    }
+
+    /// These features as one texel array: the pages are copied (the copy is submitted
+    /// here) and released once it has run.
+    pub fn into_texels(self, gpu: &Gpu) -> Result<GpuFeatures, GpuError> {
         match self.store {
-            FeatureStore::Pages(pages)
-                if gpu.profile() == KernelProfile::Cpu
-                    && gpu.texel_layers_fit(texel_width, self.height, self.views) =>
-            {
+            FeatureStore::Pages(pages) => {
                 let texels = gpu.texel_array_from_pages(
                     "features (texels)",
                     &pages,
-                    texel_width,
+                    self.width * VEC4S,
                     self.height,
                     self.views,
                 )?;
                 Ok(GpuFeatures { store: FeatureStore::Texels(texels), ..self })
             }
-            store => Ok(GpuFeatures { store, ..self }),
+            FeatureStore::Texels(_) => Ok(self),
         }
     }
 
@@ -334,20 +341,7 @@ mod tests {
     ) -> [GpuFeatures; 2] {
         let upload =
             || upload_features(gpu, &features.data, views as u32, features.width, features.height).unwrap();
-        let texels = match upload().store {
-            FeatureStore::Pages(pages) => {
-                let t = gpu.texel_array_from_pages(
-                    "texels",
-                    &pages,
-                    16 * features.width,
-                    features.height,
-                    views as u32,
-                );
-                GpuFeatures { store: FeatureStore::Texels(t.unwrap()), views: views as u32, ..upload() }
-            }
-            FeatureStore::Texels(_) => unreachable!("upload_features makes pages"),
-        };
-        [upload(), texels]
+        [upload(), upload().into_texels(gpu).unwrap()]
     }
 
     fn store_name(f: &GpuFeatures) -> &'static str {
@@ -535,29 +529,15 @@ mod tests {
         let paged =
             GpuFeatures::paged(PagedTensor { pages, items_per_page: 3 }, 8, features.width, features.height);
         let cameras = upload_cameras(gpu, &cams).unwrap();
-        let costs = gpu.zeros("global", 4 * expected.grid.cell_count() as u64).unwrap();
-        run(gpu, |pass| kernel.global(gpu, pass, &expected.grid, &paged, &cameras, &costs));
-        assert_samples_close(
-            "paged features",
-            &gpu.read::<f32>(&costs).unwrap(),
-            &expected.values,
-            COST_TOLERANCE,
-        );
-        // The three pages copied into one texel array, each at its views' layers.
-        let texels = match &paged.store {
-            FeatureStore::Pages(pages) => {
-                gpu.texel_array_from_pages("texels", pages, 16 * features.width, features.height, 8)
-            }
-            FeatureStore::Texels(_) => unreachable!("built from pages"),
+        let costs = |f: &GpuFeatures| {
+            let out = gpu.zeros("global", 4 * expected.grid.cell_count() as u64).unwrap();
+            run(gpu, |pass| kernel.global(gpu, pass, &expected.grid, f, &cameras, &out));
+            gpu.read::<f32>(&out).unwrap()
         };
-        let texels = GpuFeatures { store: FeatureStore::Texels(texels.unwrap()), ..paged };
-        let costs = gpu.zeros("global", 4 * expected.grid.cell_count() as u64).unwrap();
-        run(gpu, |pass| kernel.global(gpu, pass, &expected.grid, &texels, &cameras, &costs));
-        assert_samples_close(
-            "texels from pages",
-            &gpu.read::<f32>(&costs).unwrap(),
-            &expected.values,
-            COST_TOLERANCE,
-        );
+        assert_samples_close("paged features", &costs(&paged), &expected.values, COST_TOLERANCE);
+        // The three pages copied into one texel array, each at its views' layers.
+        let texels = paged.into_texels(gpu).unwrap();
+        assert_eq!(store_name(&texels), "texels");
+        assert_samples_close("texels from pages", &costs(&texels), &expected.values, COST_TOLERANCE);
     }
 }

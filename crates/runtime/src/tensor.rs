@@ -209,6 +209,20 @@ pub struct PagedTensor {
     pub items_per_page: usize,
 }
 
+/// A read-only rgba32float texture of `layers` layers, filled by uploads or copies.
+fn texel_descriptor(name: &str, width: u32, height: u32, layers: u32) -> wgpu::TextureDescriptor<'_> {
+    wgpu::TextureDescriptor {
+        label: Some(name),
+        size: wgpu::Extent3d { width, height, depth_or_array_layers: layers },
+        mip_level_count: 1,
+        sample_count: 1,
+        dimension: wgpu::TextureDimension::D2,
+        format: wgpu::TextureFormat::Rgba32Float,
+        usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+        view_formats: &[],
+    }
+}
+
 const STORAGE: wgpu::BufferUsages =
     wgpu::BufferUsages::STORAGE.union(wgpu::BufferUsages::COPY_SRC).union(wgpu::BufferUsages::COPY_DST);
 
@@ -338,31 +352,13 @@ impl Gpu {
         let texture = self.checked(name, || {
             self.device.create_texture_with_data(
                 &self.queue,
-                &wgpu::TextureDescriptor {
-                    label: Some(name),
-                    size: wgpu::Extent3d { width, height, depth_or_array_layers: 1 },
-                    mip_level_count: 1,
-                    sample_count: 1,
-                    dimension: wgpu::TextureDimension::D2,
-                    format: wgpu::TextureFormat::Rgba32Float,
-                    usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
-                    view_formats: &[],
-                },
+                &texel_descriptor(name, width, height, 1),
                 wgpu::util::TextureDataOrder::LayerMajor,
                 bytemuck::cast_slice(data),
             )
         })?;
         let view = texture.create_view(&wgpu::TextureViewDescriptor::default());
-        self.memory.allocate(bytes);
-        Ok(Texels {
-            texture,
-            view,
-            width,
-            height,
-            bytes,
-            name: name.to_string(),
-            tracker: self.memory.clone(),
-        })
+        Ok(self.tracked_texels(name, texture, view, width, height, bytes))
     }
 
     /// Whether a texture array of `layers` layers of `width` x `height` texels fits the device.
@@ -394,16 +390,7 @@ impl Gpu {
             return Err(GpuError::TensorTooLarge { name: name.to_string(), bytes, limit });
         }
         let texture = self.checked(name, || {
-            let texture = self.device.create_texture(&wgpu::TextureDescriptor {
-                label: Some(name),
-                size: wgpu::Extent3d { width, height, depth_or_array_layers: layers },
-                mip_level_count: 1,
-                sample_count: 1,
-                dimension: wgpu::TextureDimension::D2,
-                format: wgpu::TextureFormat::Rgba32Float,
-                usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
-                view_formats: &[],
-            });
+            let texture = self.device.create_texture(&texel_descriptor(name, width, height, layers));
             let mut encoder =
                 self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(name) });
             let mut first = 0;
@@ -436,16 +423,20 @@ impl Gpu {
             dimension: Some(wgpu::TextureViewDimension::D2Array),
             ..Default::default()
         });
+        Ok(self.tracked_texels(name, texture, view, width, height, bytes))
+    }
+
+    fn tracked_texels(
+        &self,
+        name: &str,
+        texture: wgpu::Texture,
+        view: wgpu::TextureView,
+        width: u32,
+        height: u32,
+        bytes: u64,
+    ) -> Texels {
         self.memory.allocate(bytes);
-        Ok(Texels {
-            texture,
-            view,
-            width,
-            height,
-            bytes,
-            name: name.to_string(),
-            tracker: self.memory.clone(),
-        })
+        Texels { texture, view, width, height, bytes, name: name.to_string(), tracker: self.memory.clone() }
     }
 
     /// Uploads `data` (`items` equal parts along the outer axis) as pages of whole items
