@@ -11,27 +11,58 @@
 // one 64-row block of X: each lane loads 8 of its rows, and subgroupBroadcast (a
 // register shuffle, not a load) hands every row to every lane; each lane loads its own
 // 8 rows of W. Per K-quad a subgroup loads 64 + 64 vec4 for 8·64·8·4 multiply-adds, where
-// matmul_registers loads 8·48 vec4 for 8·32·16·4. W comes as texels: lavapipe fetches a
-// texel for all lanes at once, where a storage load is a loop over the lanes (the
-// weights are uploaded once, so the texture costs no copies).
-//
-// Bindings: those of matmul.wgsl but 2: W is 6, weight_texels [N rows of K/4 rgba32float
-// texels], texel (k, n) = W[n, 4k … 4k + 3]. Dispatch: one subgroup per 64x64 block of Y (lane l
-// takes columns 8l … 8l + 7 of the block), blocks folded 1D over whole workgroups:
-// ceil(ceil(M/64)·ceil(N/64)·8 / 64) workgroups of 64. The host picks this variant only
-// where the device has subgroups of exactly 8 lanes, consecutive in the workgroup.
+// matmul_registers loads 8·48 vec4 for 8·32·16·4. X and W both come as texels: lavapipe
+// fetches a texel for all lanes at once, where a storage load is a loop over the lanes
+// that inserts each lane's value through the stack. The weights are uploaded as texels
+// once; X is copied into texels by `matmul_x_texels` before each product, which reads
+// every row of X once where the product reads it once per 64 columns of Y (measured on a
+// Zen 3 host: the product ~40% faster; on an earlier AVX-512 host 5–6%, ARCHITECTURE.md).
 // A 16-lane version (lavapipe at 512 bits) measured 8–16% slower (ARCHITECTURE.md).
+//
+// Bindings: those of matmul.wgsl but 1 and 2: X is 7, x_texels [M rows of K/4 rgba32float
+// texels], texel (k, r) = the product's row r of X at 4k … 4k + 3 (as matmul_x_texels
+// writes it; the product's x_row is 0); W is 6, weight_texels [N rows of K/4 texels],
+// texel (k, n) = W[n, 4k … 4k + 3]. Dispatch: one subgroup per 64x64 block of Y
+// (lane l takes columns 8l … 8l + 7 of the block), blocks folded 1D over whole
+// workgroups: ceil(ceil(M/64)·ceil(N/64)·8 / 64) workgroups of 64. The host picks this
+// variant only where the device has subgroups of exactly 8 lanes, consecutive in the
+// workgroup.
+//
+// matmul_x_texels: rows x_row … x_row + M - 1 of X (binding 1) into rows 0 … M - 1 of
+// x_texels_out (binding 8, the texture the product then reads as 7). One thread per row
+// (each walks the row's K/4 vec4), ceil(M / 64) workgroups of 64, folded.
 
 const SUBGROUP_LANES: u32 = 8u;
 const SUBGROUP_ROWS: u32 = 64u;
 const LANE_COLS: u32 = 8u;
 
 @group(0) @binding(6) var weight_texels: texture_2d<f32>;
+@group(0) @binding(7) var x_texels: texture_2d<f32>;
+@group(0) @binding(8) var x_texels_out: texture_storage_2d<rgba32float, write>;
+
+@compute @workgroup_size(WORKGROUP)
+fn matmul_x_texels(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
+                   @builtin(num_workgroups) groups: vec3<u32>) {
+    let row = thread_index(wid, lid, groups);
+    if (row >= matmul_params.rows) {
+        return;
+    }
+    let k4 = matmul_params.inner / 4u;
+    let first = (matmul_params.x_row + row) * k4;
+    for (var k = 0u; k < k4; k++) {
+        textureStore(x_texels_out, vec2(k, row), x[first + k]);
+    }
+}
 
 // W's rows `rows` at K-quad k: column j is row rows[j] (w_quad's layout).
 fn w_texel_quad(rows: vec4<u32>, k: u32) -> mat4x4<f32> {
     return mat4x4<f32>(textureLoad(weight_texels, vec2(k, rows.x), 0), textureLoad(weight_texels, vec2(k, rows.y), 0),
                        textureLoad(weight_texels, vec2(k, rows.z), 0), textureLoad(weight_texels, vec2(k, rows.w), 0));
+}
+
+// Row r of X at K-quad k.
+fn x_texel(r: u32, k: u32) -> vec4<f32> {
+    return textureLoad(x_texels, vec2(k, r), 0);
 }
 
 // 4 rows x 8 columns of Y (or W's 8 rows at one K-quad): two quads side by side.
@@ -114,16 +145,15 @@ fn matmul_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
     // This lane's rows of the block: row + lane + 8t for t = 0 … 7 (clamped like x_quad's).
     let steps = vec4(0u, 8u, 16u, 24u);
     let last = vec4(m - 1u);
-    let xs = vec4(matmul_params.x_row * k4);
-    let lo = xs + min(vec4(row + lane) + steps, last) * k4;
-    let hi = xs + min(vec4(row + lane + 32u) + steps, last) * k4;
+    let lo = min(vec4(row + lane) + steps, last);
+    let hi = min(vec4(row + lane + 32u) + steps, last);
     var a0: Rows16; var a1: Rows16; var a2: Rows16; var a3: Rows16;
     for (var k = 0u; k < k4; k++) {
         let wk = Pair(w_texel_quad(w0, k), w_texel_quad(w1, k));
-        a0 = rows16_step(a0, shared_rows(x[lo.x + k], x[lo.y + k]), wk);
-        a1 = rows16_step(a1, shared_rows(x[lo.z + k], x[lo.w + k]), wk);
-        a2 = rows16_step(a2, shared_rows(x[hi.x + k], x[hi.y + k]), wk);
-        a3 = rows16_step(a3, shared_rows(x[hi.z + k], x[hi.w + k]), wk);
+        a0 = rows16_step(a0, shared_rows(x_texel(lo.x, k), x_texel(lo.y, k)), wk);
+        a1 = rows16_step(a1, shared_rows(x_texel(lo.z, k), x_texel(lo.w, k)), wk);
+        a2 = rows16_step(a2, shared_rows(x_texel(hi.x, k), x_texel(hi.y, k)), wk);
+        a3 = rows16_step(a3, shared_rows(x_texel(hi.z, k), x_texel(hi.w, k)), wk);
     }
     var quads = block_quads(a0, a1, a2, a3);
     let left = column_terms(col);

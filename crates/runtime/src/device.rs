@@ -219,6 +219,12 @@ impl Gpu {
         self.report.max_storage_binding = self.report.max_storage_binding.min(bytes.max(4));
     }
 
+    /// Makes textures at most `side` texels on a side from now on (never more than the
+    /// adapter allows): exercises the splitting of what exceeds a texture on small inputs.
+    pub fn limit_texture_side(&mut self, side: u32) {
+        self.report.max_texture_side = self.report.max_texture_side.min(side.max(1));
+    }
+
     /// Runs `f` (resource creation, encoding, submission) inside validation and
     /// out-of-memory error scopes and turns what they catch into typed errors.
     pub fn checked<R>(&self, stage: &str, f: impl FnOnce() -> R) -> Result<R, GpuError> {

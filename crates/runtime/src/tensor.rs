@@ -210,7 +210,13 @@ pub struct PagedTensor {
 }
 
 /// A read-only rgba32float texture of `layers` layers, filled by uploads or copies.
-fn texel_descriptor(name: &str, width: u32, height: u32, layers: u32) -> wgpu::TextureDescriptor<'_> {
+fn texel_descriptor(
+    name: &str,
+    width: u32,
+    height: u32,
+    layers: u32,
+    usage: wgpu::TextureUsages,
+) -> wgpu::TextureDescriptor<'_> {
     wgpu::TextureDescriptor {
         label: Some(name),
         size: wgpu::Extent3d { width, height, depth_or_array_layers: layers },
@@ -218,10 +224,13 @@ fn texel_descriptor(name: &str, width: u32, height: u32, layers: u32) -> wgpu::T
         sample_count: 1,
         dimension: wgpu::TextureDimension::D2,
         format: wgpu::TextureFormat::Rgba32Float,
-        usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+        usage,
         view_formats: &[],
     }
 }
+
+const UPLOADED_TEXELS: wgpu::TextureUsages =
+    wgpu::TextureUsages::TEXTURE_BINDING.union(wgpu::TextureUsages::COPY_DST);
 
 const STORAGE: wgpu::BufferUsages =
     wgpu::BufferUsages::STORAGE.union(wgpu::BufferUsages::COPY_SRC).union(wgpu::BufferUsages::COPY_DST);
@@ -344,15 +353,11 @@ impl Gpu {
         height: u32,
     ) -> Result<Texels, GpuError> {
         assert_eq!(data.len() as u64, 4 * width as u64 * height as u64, "{name}: texel data");
-        let bytes = 16 * width as u64 * height as u64;
-        if !self.texels_fit(width, height) {
-            let side = self.report.max_texture_side as u64;
-            return Err(GpuError::TensorTooLarge { name: name.to_string(), bytes, limit: 16 * side * side });
-        }
+        let bytes = self.check_texels(name, width, height)?;
         let texture = self.checked(name, || {
             self.device.create_texture_with_data(
                 &self.queue,
-                &texel_descriptor(name, width, height, 1),
+                &texel_descriptor(name, width, height, 1, UPLOADED_TEXELS),
                 wgpu::util::TextureDataOrder::LayerMajor,
                 bytemuck::cast_slice(data),
             )
@@ -390,7 +395,8 @@ impl Gpu {
             return Err(GpuError::TensorTooLarge { name: name.to_string(), bytes, limit });
         }
         let texture = self.checked(name, || {
-            let texture = self.device.create_texture(&texel_descriptor(name, width, height, layers));
+            let texture =
+                self.device.create_texture(&texel_descriptor(name, width, height, layers, UPLOADED_TEXELS));
             let mut encoder =
                 self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(name) });
             let mut first = 0;
@@ -423,6 +429,29 @@ impl Gpu {
             dimension: Some(wgpu::TextureViewDimension::D2Array),
             ..Default::default()
         });
+        Ok(self.tracked_texels(name, texture, view, width, height, bytes))
+    }
+
+    /// The bytes of a `width` x `height` texture of rgba32float texels, or `TensorTooLarge`
+    /// where a side exceeds the device's limit.
+    fn check_texels(&self, name: &str, width: u32, height: u32) -> Result<u64, GpuError> {
+        let bytes = 16 * width as u64 * height as u64;
+        if !self.texels_fit(width, height) {
+            let side = self.report.max_texture_side as u64;
+            return Err(GpuError::TensorTooLarge { name: name.to_string(), bytes, limit: 16 * side * side });
+        }
+        Ok(bytes)
+    }
+
+    /// An uninitialised `width` x `height` rgba32float texture that kernels write as a
+    /// storage texture and later ones read as texels: for data copied into texels on the
+    /// device. Refuses a side beyond the device's limit like [`Gpu::upload_texels`].
+    pub fn storage_texels(&self, name: &str, width: u32, height: u32) -> Result<Texels, GpuError> {
+        let bytes = self.check_texels(name, width, height)?;
+        let usage = wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::STORAGE_BINDING;
+        let texture = self
+            .checked(name, || self.device.create_texture(&texel_descriptor(name, width, height, 1, usage)))?;
+        let view = texture.create_view(&wgpu::TextureViewDescriptor::default());
         Ok(self.tracked_texels(name, texture, view, width, height, bytes))
     }
 

@@ -19,7 +19,7 @@
 use crate::{KernelVariants, Shader, Variant};
 use bytemuck::{Pod, Zeroable};
 use s2smvs_runtime::{Gpu, GpuError, Tensor, Texels};
-use std::sync::OnceLock;
+use std::sync::{Mutex, OnceLock};
 
 // Mirrors of the WGSL constants that shape the dispatch.
 const BLOCK_ROWS: u64 = 32;
@@ -27,6 +27,8 @@ const BLOCK_COLS: u64 = 16;
 const TILE: u64 = 64;
 const SUBGROUP_LANES: u64 = 8;
 const SUBGROUP_BLOCK: u64 = 64;
+/// The Subgroups family's copy of X into texels.
+const X_TEXELS: &str = "matmul_x_texels";
 
 const EPILOGUE_BIAS: u32 = 1;
 const EPILOGUE_GELU: u32 = 2;
@@ -195,6 +197,11 @@ impl MatmulVariant {
             .into_iter()
             .zip(&FUSION_CONSTANTS)
             .map(|(label, constants)| Variant { label, entry, constants: constants.to_vec() })
+            .chain((self == MatmulVariant::Subgroups).then_some(Variant {
+                label: X_TEXELS,
+                entry: X_TEXELS,
+                constants: Vec::new(),
+            }))
             .collect();
         Shader::with_variants(gpu, self.file(), &variants)
     }
@@ -274,6 +281,10 @@ pub struct Matmul {
     variant: MatmulVariant,
     /// Bound in place of an absent bias or gamma (never read).
     unused: Tensor,
+    /// Subgroups only: the textures X is copied into, one per width (K/4), as tall as
+    /// the most rows a product has copied yet. Reused by every product of that width:
+    /// the device runs a pass's copies and products in order.
+    x_texels: Mutex<Vec<Texels>>,
 }
 
 impl Matmul {
@@ -290,6 +301,7 @@ impl Matmul {
             fallback: OnceLock::new(),
             variant,
             unused: gpu.zeros("matmul unused", 16)?,
+            x_texels: Mutex::new(Vec::new()),
         })
     }
 
@@ -445,6 +457,52 @@ impl Matmul {
                 message: format!("tiles {tiles:?} exceed {limit} per dimension"),
             });
         }
+        let bias = bias.unwrap_or(&self.unused).binding();
+        let gamma = gamma.unwrap_or(&self.unused).binding();
+        let fusion =
+            FUSIONS.iter().position(|f| *f == flags).expect("every epilogue combination is compiled");
+        let entry = kernel.labels()[fusion];
+        if kernel == MatmulVariant::Subgroups {
+            // X goes into texels at most a texture's height of rows at a time.
+            let side = gpu.report.max_texture_side;
+            let MatmulWeight::Texels(w) = weight else { unreachable!("Subgroups reads texel weights") };
+            let mut textures = self.x_texels.lock().unwrap_or_else(|e| e.into_inner());
+            for first in (0..rows).step_by(side as usize) {
+                let chunk = side.min(rows - first);
+                let texels = x_texels(gpu, &mut textures, inner / 4, chunk)?;
+                let copy = MatmulParams {
+                    rows: chunk,
+                    inner,
+                    cols,
+                    x_row: offsets.x + first,
+                    y_row: 0,
+                    _pad: [0; 3],
+                };
+                let copy = gpu.uniform("matmul x texels", &copy);
+                let copy_bindings = [(0, copy.as_entire_binding()), (1, x.binding()), (8, texels.binding())];
+                self.shader.dispatch(gpu, pass, X_TEXELS, &copy_bindings, chunk as u64);
+                let p = MatmulParams {
+                    rows: chunk,
+                    inner,
+                    cols,
+                    x_row: 0,
+                    y_row: offsets.y + first,
+                    _pad: [0; 3],
+                };
+                let params = gpu.uniform("matmul", &p);
+                let bindings = [
+                    (0, params.as_entire_binding()),
+                    (7, texels.binding()),
+                    (6, w.binding()),
+                    (3, bias.clone()),
+                    (4, gamma.clone()),
+                    (5, y.binding()),
+                ];
+                let blocks = (chunk as u64).div_ceil(SUBGROUP_BLOCK) * n.div_ceil(SUBGROUP_BLOCK);
+                self.shader.dispatch(gpu, pass, entry, &bindings, blocks * SUBGROUP_LANES);
+            }
+            return Ok(());
+        }
         let p = MatmulParams { rows, inner, cols, x_row: offsets.x, y_row: offsets.y, _pad: [0; 3] };
         let params = gpu.uniform("matmul", &p);
         let weight_binding = match weight {
@@ -455,13 +513,10 @@ impl Matmul {
             (0, params.as_entire_binding()),
             (1, x.binding()),
             weight_binding,
-            (3, bias.unwrap_or(&self.unused).binding()),
-            (4, gamma.unwrap_or(&self.unused).binding()),
+            (3, bias),
+            (4, gamma),
             (5, y.binding()),
         ];
-        let fusion =
-            FUSIONS.iter().position(|f| *f == flags).expect("every epilogue combination is compiled");
-        let entry = kernel.labels()[fusion];
         match kernel {
             MatmulVariant::Registers => {
                 let shader = match self.variant {
@@ -481,13 +536,34 @@ impl Matmul {
                 let groups = [tiles[0] as u32, tiles[1] as u32, 1];
                 self.shader.dispatch_workgroups(gpu, pass, entry, &bindings, groups);
             }
-            MatmulVariant::Subgroups => {
-                let blocks = m.div_ceil(SUBGROUP_BLOCK) * n.div_ceil(SUBGROUP_BLOCK);
-                self.shader.dispatch(gpu, pass, entry, &bindings, blocks * SUBGROUP_LANES);
-            }
+            MatmulVariant::Subgroups => unreachable!("dispatched above"),
         }
         Ok(())
     }
+}
+
+/// The texture of `textures` of `width` texels, made (or replaced by one of `rows` rows)
+/// where there is none yet that holds `rows` rows.
+fn x_texels<'t>(
+    gpu: &Gpu,
+    textures: &'t mut Vec<Texels>,
+    width: u32,
+    rows: u32,
+) -> Result<&'t Texels, ShapeError> {
+    let found = textures.iter().position(|t| t.width == width);
+    if let Some(i) = found.filter(|&i| textures[i].height >= rows) {
+        return Ok(&textures[i]);
+    }
+    let texels = gpu
+        .storage_texels("matmul x texels", width, rows)
+        .map_err(|e| ShapeError { kernel: "matmul", message: format!("X as texels: {e}") })?;
+    let i = found.unwrap_or(textures.len());
+    if i == textures.len() {
+        textures.push(texels);
+    } else {
+        textures[i] = texels;
+    }
+    Ok(&textures[i])
 }
 
 #[cfg(test)]
@@ -684,6 +760,52 @@ pub(crate) mod tests {
             let what = format!("{:?} rows {skip_x}.. into {skip_y}..", kernel.variant());
             assert_close(&what, &gpu.read::<f32>(&y).unwrap(), &expected, tol, tol);
         }
+    }
+
+    /// Subgroups copies X into texels a texture's height of rows at a time, into one
+    /// texture per width that later products reuse. With a texture side of 64, in one
+    /// pass: a 40-row product from row 37 of a taller x makes a 40-row texture; a 150-row
+    /// product replaces it with a 64-row one and copies three chunks (64, 64, 22 rows:
+    /// each chunk's input and output rows offset right); a 90-row one reuses it.
+    #[test]
+    fn subgroups_copy_x_into_texels_a_texture_height_at_a_time() {
+        let mut gpu = s2smvs_runtime::Gpu::new().unwrap();
+        if !MatmulVariant::Subgroups.runs_on(&gpu) {
+            eprintln!("no 8-lane subgroups on {}: nothing to test", gpu.report.name);
+            return;
+        }
+        gpu.limit_texture_side(64);
+        let gpu = &gpu;
+        let kernel = Matmul::with_variant(gpu, MatmulVariant::Subgroups).unwrap();
+        let (k, n, skip) = (36, 20, 37);
+        let cases = [Case::new(40, k, n), Case::new(150, k, n), Case::new(90, k, n)];
+        let offsets = [RowOffsets { x: skip, y: 0 }, RowOffsets::default(), RowOffsets::default()];
+        let tensors: Vec<_> = cases
+            .iter()
+            .zip(offsets)
+            .map(|(case, at)| {
+                let mut x = values(at.x as usize * k as usize, 8);
+                x.extend(&case.x);
+                let w = kernel.upload_weight(gpu, "weight", &case.weight, n, k).unwrap();
+                assert!(matches!(w, MatmulWeight::Texels(_)), "{n}x{k} fits a side of 64");
+                let b = gpu.upload("bias", &case.bias).unwrap();
+                let y = gpu.zeros("y", 4 * case.product().len() as u64).unwrap();
+                (gpu.upload("x", &x).unwrap(), w, b, y)
+            })
+            .collect();
+        run(gpu, |pass| {
+            for ((case, at), (x, w, b, y)) in cases.iter().zip(offsets).zip(&tensors) {
+                kernel.encode_at(gpu, pass, case.shape, at, x, w, Some(b), Epilogue::Store, y).unwrap();
+            }
+        });
+        // As every_epilogue_matches_the_reference_on_awkward_sizes (K = 36).
+        let tol = 2e-5 * (k as f32).sqrt();
+        for (case, (_, _, _, y)) in cases.iter().zip(&tensors) {
+            let what = format!("{} rows", case.shape.rows);
+            assert_close(&what, &gpu.read::<f32>(y).unwrap(), &case.product(), tol, tol);
+        }
+        let textures = kernel.x_texels.lock().unwrap();
+        assert_eq!(textures.iter().map(|t| (t.width, t.height)).collect::<Vec<_>>(), [(9, 64)]);
     }
 
     /// A weight with more rows (N) than the device's texture side stays in storage, and
