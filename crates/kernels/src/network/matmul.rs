@@ -462,10 +462,10 @@ impl Matmul {
         let fusion =
             FUSIONS.iter().position(|f| *f == flags).expect("every epilogue combination is compiled");
         let entry = kernel.labels()[fusion];
-        if kernel == MatmulVariant::Subgroups {
+        // The kernel is Subgroups only for texel weights.
+        if let (MatmulVariant::Subgroups, MatmulWeight::Texels(w)) = (kernel, weight) {
             // X goes into texels at most a texture's height of rows at a time.
             let side = gpu.report.max_texture_side;
-            let MatmulWeight::Texels(w) = weight else { unreachable!("Subgroups reads texel weights") };
             let mut textures = self.x_texels.lock().unwrap_or_else(|e| e.into_inner());
             for first in (0..rows).step_by(side as usize) {
                 let chunk = side.min(rows - first);
