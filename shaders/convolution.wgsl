@@ -56,6 +56,13 @@ struct Params {
     out_width: u32,
     flags: u32,
     channel_vecs: u32, // vec4 per packed weight row: ceil(out_channels / 4)
+    // convolution_gemm_subgroups.wgsl only, which runs a batch in chunks of images: the
+    // chunk's first image (`batch` counts the chunk's), and log2 of the width of the
+    // texture its input is copied into.
+    first_image: u32,
+    texel_shift: u32,
+    _pad0: u32,
+    _pad1: u32,
 }
 
 struct PackParams {

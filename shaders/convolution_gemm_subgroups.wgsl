@@ -10,25 +10,59 @@
 // in front of this file: the blocks, broadcasts, texel weights and multiply-adds are
 // matmul_subgroups'; the params, bindings and epilogue (bias, residual, ReLU) are
 // convolution.wgsl's. This file has where a row of X comes from (a pixel's receptive
-// field in the channel-first image, zero outside it) and where an output goes.
+// field in the chunk's input texels, zero outside it) and where an output goes.
 //
 // Why: conv2d_subgroups shares weights across lanes and loads 8 input values per
 // channel and tap for 512 multiply-adds a lane; here a lane loads 8 quads of 4 channels
 // (8 pixels) and 8 weight texels per K-quad for 2048, and W comes as texels (one vector
 // fetch for all lanes). On lavapipe this ran the head's 3x3 convolutions at the
-// matmul's rate instead of ~60% of it (cargo xtask bench-spatial).
+// matmul's rate instead of ~60% of it (cargo xtask bench-spatial). The input comes as
+// texels too, for matmul_subgroups' reason: lavapipe fetches a texel for all lanes at
+// once, where the four storage loads of a quad are four loops over the lanes that insert
+// each lane's value through the stack.
+//
+// Input texels (conv2d_input_texels writes them, one chunk of images at a time): texel
+// t = ((b·Cin/4 + c)·H + y)·W + x holds channels 4c … 4c + 3 of pixel (y, x) of the
+// chunk's image b, input ReLU applied, at (t mod 2^texel_shift, t >> texel_shift): a
+// texture of power-of-two width filled row after row, whatever the image's sides.
 //
 // Weights: rgba32float texels, Cout rows of k²·Cin/4, texel (tap·Cin/4 + c, co) =
 // W[co, 4c … 4c + 3, ky, kx] with tap = ky·k + kx (Convolution::conv2d_weights packs
 // them on the host).
-// Bindings: those of convolution.wgsl that the kernel reads, and matmul's texels:
-//   0 params, 1 input [B, Cin, H, W], 3 bias [Cout], 4 residual [B, Cout, Ho, Wo],
-//   5 output (rw), 6 weight_texels. One slice, step 1: the grid is the output.
-// Dispatch: as matmul_subgroups over M = B·Ho·Wo rows and N = Cout columns: one
-// subgroup per 64x64 block, ceil(ceil(M/64)·ceil(Cout/64)·8 / 64) workgroups of 64,
-// folded past 65535.
+// Bindings: those of convolution.wgsl that the kernels read, and matmul_subgroups'
+// texels:
+//   conv2d_input_texels: 0 params, 1 input [B, Cin, H, W], 8 x_texels_out (the input
+//     texels, written);
+//   conv2d_gemm_subgroups: 0 params, 7 x_texels (the input texels), 6 weight_texels,
+//     3 bias [Cout], 4 residual [B, Cout, Ho, Wo], 5 output (rw). One slice, step 1:
+//     the grid is the output.
+// Dispatch: conv2d_input_texels one thread per texel of the chunk,
+// ceil(chunk·Cin/4·H·W / 64) workgroups of 64; conv2d_gemm_subgroups as
+// matmul_subgroups over M = chunk·Ho·Wo rows and N = Cout columns: one subgroup per
+// 64x64 block, ceil(ceil(M/64)·ceil(Cout/64)·8 / 64) workgroups of 64. Both folded past
+// 65535.
 
-// Four output pixels' receptive fields: the offset of their image in the input and the
+fn texel_at(t: u32) -> vec2<u32> {
+    return vec2(t & ((1u << params.texel_shift) - 1u), t >> params.texel_shift);
+}
+
+@compute @workgroup_size(WORKGROUP)
+fn conv2d_input_texels(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
+                       @builtin(num_workgroups) groups: vec3<u32>) {
+    let t = thread_index(wid, lid, groups);
+    let plane = params.in_height * params.in_width;
+    let quads = params.in_channels / 4u;
+    if (t >= params.batch * quads * plane) {
+        return;
+    }
+    // Quad plane q = b·Cin/4 + c of the chunk starts at channel 4q of its first image.
+    let q = t / plane;
+    let at = (params.first_image * quads + q) * 4u * plane + (t - q * plane);
+    let v = vec4(input[at], input[at + plane], input[at + 2u * plane], input[at + 3u * plane]);
+    textureStore(x_texels_out, texel_at(t), select(v, max(v, vec4(0.0)), has(RELU_INPUT)));
+}
+
+// Four output pixels' receptive fields: the first input texel of their image and the
 // input row and column of their top-left tap (negative in the padding).
 struct Fields {
     image: vec4<u32>,
@@ -42,15 +76,15 @@ fn fields(pixels: vec4<u32>) -> Fields {
     let oy = within / vec4(params.out_width);
     let ox = within % vec4(params.out_width);
     let pad = vec4(i32(params.padding));
-    return Fields((pixels / plane) * params.in_channels * params.in_height * params.in_width,
+    return Fields((pixels / plane) * (params.in_channels / 4u) * params.in_height * params.in_width,
                   vec4<i32>(oy * params.stride) - pad, vec4<i32>(ox * params.stride) - pad);
 }
 
-// The four pixels' input at tap (ky, kx): the offset of channel 0 and whether it lies
-// inside the image (the offset of a tap in the padding is its image's first value, read
-// and then zeroed).
+// The four pixels' input at tap (ky, kx): the texel of channels 0 … 3 and whether it lies
+// inside the image (the texel of a tap in the padding is its image's first, fetched and
+// then zeroed).
 struct Taps {
-    offset: vec4<u32>,
+    texel: vec4<u32>,
     inside: vec4<bool>,
 }
 
@@ -63,19 +97,16 @@ fn taps(f: Fields, ky: u32, kx: u32) -> Taps {
     return Taps(f.image + vec4<u32>(within), inside);
 }
 
-// Channels c … c + 3 of one pixel's tap: a row of X at one K-quad.
-fn image_quad(offset: u32, inside: bool, c: u32) -> vec4<f32> {
-    let plane = params.in_height * params.in_width;
-    let at = offset + c * plane;
-    let v = vec4(input[at], input[at + plane], input[at + 2u * plane], input[at + 3u * plane]);
-    let relu = select(v, max(v, vec4(0.0)), has(RELU_INPUT));
-    return select(vec4(0.0), relu, inside);
+// Channels 4c … 4c + 3 of one pixel's tap: a row of X at one K-quad.
+fn image_quad(texel: u32, inside: bool, c: u32) -> vec4<f32> {
+    let v = textureLoad(x_texels, texel_at(texel + c * params.in_height * params.in_width), 0);
+    return select(vec4(0.0), v, inside);
 }
 
-// Rows 16g … 16g + 15 of the block at channels c …: lane l reads row 16g + l (`low`)
+// Rows 16g … 16g + 15 of the block at channel quad c: lane l reads row 16g + l (`low`)
 // and 16g + 8 + l (`high`), as matmul_subgroups' x loads.
 fn shared_taps(t: Taps, low: u32, high: u32, c: u32) -> Quads16 {
-    return shared_rows(image_quad(t.offset[low], t.inside[low], c), image_quad(t.offset[high], t.inside[high], c));
+    return shared_rows(image_quad(t.texel[low], t.inside[low], c), image_quad(t.texel[high], t.inside[high], c));
 }
 
 @compute @workgroup_size(WORKGROUP)
@@ -102,21 +133,21 @@ fn conv2d_gemm_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_i
         for (var kx = 0u; kx < params.kernel; kx++) {
             let tl = taps(lo, ky, kx);
             let th = taps(hi, ky, kx);
-            var k = (ky * params.kernel + kx) * k4;
-            for (var c = 0u; c < params.in_channels; c += 4u) {
-                let wk = Pair(w_texel_quad(w0, k), w_texel_quad(w1, k));
+            let k = (ky * params.kernel + kx) * k4;
+            for (var c = 0u; c < k4; c++) {
+                let wk = Pair(w_texel_quad(w0, k + c), w_texel_quad(w1, k + c));
                 a0 = rows16_step(a0, shared_taps(tl, 0u, 1u, c), wk);
                 a1 = rows16_step(a1, shared_taps(tl, 2u, 3u, c), wk);
                 a2 = rows16_step(a2, shared_taps(th, 0u, 1u, c), wk);
                 a3 = rows16_step(a3, shared_taps(th, 2u, 3u, c), wk);
-                k++;
             }
         }
     }
     // convolution.wgsl's epilogue over matmul_subgroups' quads, at indices computed here
     // rather than by its store (whose transposed-convolution slices cost two integer
     // divisions per output, scalar on lavapipe: ~15% of a 1x1 convolution). Pixels past
-    // M and channels past Cout are dropped.
+    // M and channels past Cout are dropped; the chunk's image b is first_image + b of the
+    // output.
     let plane = params.out_height * params.out_width;
     var quads = block_quads(a0, a1, a2, a3);
     for (var i = 0u; i < 32u; i++) {
@@ -127,7 +158,7 @@ fn conv2d_gemm_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_i
             for (var j = 0u; j < 4u; j++) {
                 let co = col + 4u * (i % 2u) + j;
                 if (pixel < m && co < n) {
-                    store_at((b * n + co) * plane + within, co, quads[i][j][q]);
+                    store_at(((params.first_image + b) * n + co) * plane + within, co, quads[i][j][q]);
                 }
             }
         }

@@ -168,15 +168,15 @@ fn filled(gpu: &Gpu, name: &str, count: u64, scale: f32) -> Result<Tensor, GpuEr
 }
 
 /// Best of `REPEATS` timed runs of `record`, after one warm-up run.
-fn best_time(gpu: &Gpu, mut record: impl FnMut(&mut wgpu::ComputePass<'_>)) -> Result<f64, GpuError> {
+fn best_time(
+    gpu: &Gpu,
+    mut record: impl FnMut(&mut wgpu::ComputePass<'_>) -> Result<(), GpuError>,
+) -> Result<f64, GpuError> {
     let mut best = f64::INFINITY;
     for run in 0..=REPEATS {
         let mut schedule = Schedule::new(gpu, true);
         let start = Instant::now();
-        schedule.stage("bench", |pass| {
-            record(pass);
-            Ok(())
-        })?;
+        schedule.stage("bench", |pass| record(pass))?;
         if run > 0 {
             best = best.min(start.elapsed().as_secs_f64());
         }
@@ -215,8 +215,9 @@ pub fn time_conv(gpu: &Gpu, variant: ConvVariant, case: &ConvCase) -> Result<Mea
     let seconds = best_time(gpu, |pass| {
         for first in (0..case.input.batch).step_by(chunk as usize) {
             let shape = ImageShape { batch: chunk.min(case.input.batch - first), ..case.input };
-            conv.conv2d(gpu, pass, &packed, &input, shape, case.stride, case.padding, &fusion, &output);
+            conv.conv2d(gpu, pass, &packed, &input, shape, case.stride, case.padding, &fusion, &output)?;
         }
+        Ok(())
     })?;
     Ok(Measurement { name: format!("{} [{kernel}]", case.name), seconds, flops: case.flops() })
 }
@@ -245,27 +246,13 @@ pub fn time_patch_embed(
     let bias = filled(gpu, "bias", dim as u64, 1.0)?;
     let tokens = gpu.zeros("tokens", rows as u64 * dim as u64 * 4)?;
     let shape = MatmulShape { rows, inner: row, cols: dim };
-    let mut failed = None;
     let seconds = best_time(gpu, |pass| {
         layout.patchify(gpu, pass, &image, input, channels, patch, 0..rows, &patches);
         let whole = RowOffsets::default();
-        if let Err(e) = matmul.encode_at(
-            gpu,
-            pass,
-            shape,
-            whole,
-            &patches,
-            &weight,
-            Some(&bias),
-            Epilogue::Store,
-            &tokens,
-        ) {
-            failed = Some(e);
-        }
+        matmul
+            .encode_at(gpu, pass, shape, whole, &patches, &weight, Some(&bias), Epilogue::Store, &tokens)
+            .map_err(|e| GpuError::Validation { stage: "patch embed".into(), message: e.to_string() })
     })?;
-    if let Some(e) = failed {
-        return Err(GpuError::Validation { stage: "patch embed".into(), message: e.to_string() });
-    }
     // The convolution's multiply-adds, not the padded row's.
     let flops = 2.0 * rows as f64 * (channels * patch * patch) as f64 * dim as f64;
     let name = format!(
@@ -288,6 +275,7 @@ pub fn time_max_pool(gpu: &Gpu, views: u32) -> Result<Measurement, GpuError> {
             let shape = ImageShape { batch: chunk.min(views - first), ..shape };
             pooling.max_pool2d(gpu, pass, &input, shape, 64, 3, 2, 1, &output);
         }
+        Ok(())
     })?;
     Ok(Measurement { name: "max pool 3x3/2 64 @238x322".into(), seconds, flops: 0.0 })
 }

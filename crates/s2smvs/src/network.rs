@@ -272,7 +272,7 @@ impl Conv {
             self.padding,
             &fusion,
             &out.tensor,
-        );
+        )?;
         Ok(out)
     }
 }

@@ -9,6 +9,7 @@
 use crate::{KernelVariants, Shader};
 use bytemuck::{Pod, Zeroable};
 use s2smvs_runtime::{Gpu, GpuError, Tensor, Texels};
+use std::sync::Mutex;
 
 const WORKGROUP: u64 = crate::shader::WORKGROUP;
 // Mirrors of the WGSL constants that shape the dispatch.
@@ -23,6 +24,8 @@ const SUBGROUP_LANES: u64 = 8;
 /// The implicit GEMM on matmul_subgroups' blocks (Subgroups variant, Cin a multiple of 4).
 const GEMM_FILE: &str = "convolution_gemm_subgroups.wgsl";
 const GEMM_ENTRY: &str = "conv2d_gemm_subgroups";
+/// Its copy of a chunk of the input into texels.
+const INPUT_TEXELS_ENTRY: &str = "conv2d_input_texels";
 /// vec4 after the packed weights: the widest channel block (conv2d_subgroups') reads
 /// up to this far past the last row.
 const SLACK_VECS: u64 = SUBGROUP_VECS;
@@ -52,6 +55,9 @@ struct ConvParams {
     out_width: u32,
     flags: u32,
     channel_vecs: u32,
+    first_image: u32,
+    texel_shift: u32,
+    _pad: [u32; 2],
 }
 
 /// The WGSL `PackParams`: where packed element (slice, tap, ci, co) is in the source.
@@ -81,8 +87,8 @@ pub enum ConvVariant {
     /// RegisterBlocked with 64-channel blocks whose weights the lanes of an 8-lane
     /// subgroup load two vec4 each of and broadcast: CPU rasterisers with subgroups.
     /// Where Cin is a multiple of 4 (and the weights fit a texture) the convolution runs
-    /// instead as an implicit GEMM on the subgroup matmul's blocks with texel weights
-    /// (convolution_gemm_subgroups.wgsl). With 3 channels (the stem) quads padded with
+    /// instead as an implicit GEMM on the subgroup matmul's blocks with texel weights and
+    /// its input copied into texels (convolution_gemm_subgroups.wgsl). With 3 channels (the stem) quads padded with
     /// zero channels were no faster than conv2d_subgroups. (The patch embeds run as
     /// patchify + matmul, not here.)
     Subgroups,
@@ -159,6 +165,17 @@ pub struct Fusion<'a> {
     pub residual: Option<&'a Tensor>,
 }
 
+impl Fusion<'_> {
+    /// The kernels' `flags`.
+    fn flags(&self) -> u32 {
+        let flag = |on: bool, bit: u32| if on { bit } else { 0 };
+        flag(self.bias.is_some(), HAS_BIAS)
+            | flag(self.relu_input, RELU_INPUT)
+            | flag(self.relu_output, RELU_OUTPUT)
+            | flag(self.residual.is_some(), HAS_RESIDUAL)
+    }
+}
+
 /// Where a convolution's packed weights live.
 pub enum ConvWeights {
     /// convolution.wgsl's layout: `slices` matrices of `kernel²·Cin` rows of
@@ -193,6 +210,10 @@ pub struct Convolution {
     variant: ConvVariant,
     /// Bound where an optional input (bias, residual) is absent; never read.
     unbound: Tensor,
+    /// Subgroups only: the implicit GEMM's input as texels, kept for the next
+    /// convolution (replaced by a taller one where it needs more rows). Every use is
+    /// a copy and then the GEMMs that read it, which the device runs in order.
+    input_texels: Mutex<Option<Texels>>,
 }
 
 impl Convolution {
@@ -205,7 +226,7 @@ impl Convolution {
     /// Subgroups is refused (`GpuError::Unsupported`) where [`ConvVariant::runs_on`] says no.
     pub fn with_variant(gpu: &Gpu, variant: ConvVariant) -> Result<Self, GpuError> {
         let gemm = match variant {
-            ConvVariant::Subgroups => Some(Shader::new(gpu, GEMM_FILE, &[GEMM_ENTRY])?),
+            ConvVariant::Subgroups => Some(Shader::new(gpu, GEMM_FILE, &[INPUT_TEXELS_ENTRY, GEMM_ENTRY])?),
             _ => None,
         };
         Ok(Convolution {
@@ -213,6 +234,7 @@ impl Convolution {
             gemm,
             variant,
             unbound: gpu.zeros("convolution: unbound", 4)?,
+            input_texels: Mutex::new(None),
         })
     }
 
@@ -346,7 +368,9 @@ impl Convolution {
     }
 
     /// `output = conv2d(input)` with `fusion`: `input [B, Cin, H, W]`, output
-    /// `[B, Cout, Ho, Wo]` or `[B, Ho·Wo, Cout]` with `Ho = (H + 2p − k)/s + 1`.
+    /// `[B, Cout, Ho, Wo]` with `Ho = (H + 2p − k)/s + 1`. Fails only where texel
+    /// weights need the input as texels and that texture cannot be made (an image larger
+    /// than a texture holds, or out of memory).
     #[allow(clippy::too_many_arguments)]
     pub fn conv2d(
         &self,
@@ -359,7 +383,7 @@ impl Convolution {
         padding: u32,
         fusion: &Fusion<'_>,
         output: &Tensor,
-    ) {
+    ) -> Result<(), GpuError> {
         assert_eq!(weights.slices, 1, "transposed-convolution weights go to conv_transpose2d");
         let out_h = conv_output_size(shape.height, weights.kernel, stride, padding);
         let out_w = conv_output_size(shape.width, weights.kernel, stride, padding);
@@ -380,8 +404,17 @@ impl Convolution {
             out_width: out_w,
             flags: 0,
             channel_vecs: weights.channel_vecs(),
+            first_image: 0,
+            texel_shift: 0,
+            _pad: [0; 2],
         };
-        self.encode(gpu, pass, p, weights, input, fusion, output);
+        match &weights.weights {
+            ConvWeights::Packed(w) => {
+                self.encode(gpu, pass, p, w, input, fusion, output);
+                Ok(())
+            }
+            ConvWeights::Texels(w) => self.encode_gemm(gpu, pass, p, w, input, fusion, output),
+        }
     }
 
     /// `output = conv_transpose2d(input) + bias` with stride = the packed kernel size:
@@ -420,66 +453,130 @@ impl Convolution {
             out_width: shape.width * step,
             flags: 0,
             channel_vecs: weights.channel_vecs(),
+            first_image: 0,
+            texel_shift: 0,
+            _pad: [0; 2],
         };
-        self.encode(gpu, pass, p, weights, input, &Fusion { bias, ..Fusion::default() }, output);
+        let ConvWeights::Packed(w) = &weights.weights else {
+            panic!("texel weights are a convolution's (conv2d_weights), not a transposed one's");
+        };
+        self.encode(gpu, pass, p, w, input, &Fusion { bias, ..Fusion::default() }, output);
     }
 
+    /// convolution.wgsl's kernels (or conv2d_subgroups) on packed weights.
     #[allow(clippy::too_many_arguments)]
     fn encode(
         &self,
         gpu: &Gpu,
         pass: &mut wgpu::ComputePass<'_>,
         mut p: ConvParams,
-        weights: &PackedWeights,
+        weights: &Tensor,
         input: &Tensor,
         fusion: &Fusion<'_>,
         output: &Tensor,
     ) {
-        let in_count = p.batch as u64 * p.in_channels as u64 * p.in_height as u64 * p.in_width as u64;
-        let out_count = p.batch as u64 * p.out_channels as u64 * p.out_height as u64 * p.out_width as u64;
-        assert!(
-            input.bytes >= in_count * 4,
-            "{}: {} bytes, {in_count} values needed",
-            input.name,
-            input.bytes
-        );
-        assert!(
-            output.bytes >= out_count * 4,
-            "{}: {} bytes, {out_count} values needed",
-            output.name,
-            output.bytes
-        );
-        let flag = |on: bool, bit: u32| if on { bit } else { 0 };
-        p.flags = flag(fusion.bias.is_some(), HAS_BIAS)
-            | flag(fusion.relu_input, RELU_INPUT)
-            | flag(fusion.relu_output, RELU_OUTPUT)
-            | flag(fusion.residual.is_some(), HAS_RESIDUAL);
+        check_sizes(&p, input, output);
+        p.flags = fusion.flags();
         let params = gpu.uniform("conv2d", &p);
-        let (shader, entry, threads, weight) = match &weights.weights {
-            ConvWeights::Packed(t) => (
-                &self.shader,
-                self.variant.entry(),
-                self.variant.workgroups(&p) * WORKGROUP,
-                (2, t.binding()),
-            ),
-            ConvWeights::Texels(t) => {
-                assert_eq!(p.slices, 1, "texel weights are a convolution's, not a transposed one's");
-                let gemm = self.gemm.as_ref().expect("texel weights come from a variant with the GEMM");
-                let pixels = p.batch as u64 * p.out_height as u64 * p.out_width as u64;
-                let blocks = pixels.div_ceil(GEMM_BLOCK) * (p.out_channels as u64).div_ceil(GEMM_BLOCK);
-                (gemm, GEMM_ENTRY, blocks * SUBGROUP_LANES, (6, t.binding()))
-            }
-        };
+        let [bias, residual, out] = self.epilogue_bindings(fusion, output);
         let bindings = [
             (0, params.as_entire_binding()),
             (1, input.binding()),
-            weight,
+            (2, weights.binding()),
+            bias,
+            residual,
+            out,
+        ];
+        let entry = self.variant.entry();
+        self.shader.dispatch(gpu, pass, entry, &bindings, self.variant.workgroups(&p) * WORKGROUP);
+    }
+
+    /// The implicit GEMM on texel weights, a chunk of images at a time: as many as the
+    /// input texture holds (all of them at the network's sizes), each chunk copied into
+    /// it and then multiplied.
+    #[allow(clippy::too_many_arguments)]
+    fn encode_gemm(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        mut p: ConvParams,
+        weights: &Texels,
+        input: &Tensor,
+        fusion: &Fusion<'_>,
+        output: &Tensor,
+    ) -> Result<(), GpuError> {
+        check_sizes(&p, input, output);
+        p.flags = fusion.flags();
+        let gemm = self.gemm.as_ref().expect("texel weights come from a variant with the GEMM");
+        // The widest power of two a texture allows, so that the kernels find a texel's
+        // row and column with a shift and a mask.
+        let side = gpu.report.max_texture_side;
+        p.texel_shift = side.ilog2();
+        let width = 1u32 << p.texel_shift;
+        let image_texels = (p.in_channels / 4) as u64 * p.in_height as u64 * p.in_width as u64;
+        let capacity = width as u64 * side as u64;
+        let images = (capacity / image_texels).min(p.batch as u64) as u32;
+        if images == 0 {
+            return Err(GpuError::TensorTooLarge {
+                name: format!("{} (one image as texels)", input.name),
+                bytes: 16 * image_texels,
+                limit: 16 * capacity,
+            });
+        }
+        let rows = (images as u64 * image_texels).div_ceil(width as u64) as u32;
+        let mut kept = self.input_texels.lock().unwrap_or_else(|e| e.into_inner());
+        if kept.as_ref().is_none_or(|t| t.width != width || t.height < rows) {
+            *kept = None; // the old texture goes before the new one is made
+            *kept = Some(gpu.storage_texels("conv2d input texels", width, rows)?);
+        }
+        let texels = kept.as_ref().expect("made above");
+        let [bias, residual, out] = self.epilogue_bindings(fusion, output);
+        for first in (0..p.batch).step_by(images as usize) {
+            let chunk = ConvParams { batch: images.min(p.batch - first), first_image: first, ..p };
+            let params = gpu.uniform("conv2d chunk", &chunk);
+            let copy = [(0, params.as_entire_binding()), (1, input.binding()), (8, texels.binding())];
+            gemm.dispatch(gpu, pass, INPUT_TEXELS_ENTRY, &copy, chunk.batch as u64 * image_texels);
+            let outputs = chunk.batch as u64 * p.out_height as u64 * p.out_width as u64;
+            let blocks = outputs.div_ceil(GEMM_BLOCK) * (p.out_channels as u64).div_ceil(GEMM_BLOCK);
+            let bindings = [
+                (0, params.as_entire_binding()),
+                (7, texels.binding()),
+                (6, weights.binding()),
+                bias.clone(),
+                residual.clone(),
+                out.clone(),
+            ];
+            gemm.dispatch(gpu, pass, GEMM_ENTRY, &bindings, blocks * SUBGROUP_LANES);
+        }
+        Ok(())
+    }
+
+    /// Bindings 3 (bias), 4 (residual) and 5 (output) of every convolution kernel.
+    fn epilogue_bindings<'a>(
+        &'a self,
+        fusion: &Fusion<'a>,
+        output: &'a Tensor,
+    ) -> [(u32, wgpu::BindingResource<'a>); 3] {
+        [
             (3, fusion.bias.unwrap_or(&self.unbound).binding()),
             (4, fusion.residual.unwrap_or(&self.unbound).binding()),
             (5, output.binding()),
-        ];
-        shader.dispatch(gpu, pass, entry, &bindings, threads);
+        ]
     }
+}
+
+/// Panics unless `input` and `output` hold `p`'s tensors (a program error: the network
+/// sizes them).
+fn check_sizes(p: &ConvParams, input: &Tensor, output: &Tensor) {
+    let in_count = p.batch as u64 * p.in_channels as u64 * p.in_height as u64 * p.in_width as u64;
+    let out_count = p.batch as u64 * p.out_channels as u64 * p.out_height as u64 * p.out_width as u64;
+    assert!(input.bytes >= in_count * 4, "{}: {} bytes, {in_count} values needed", input.name, input.bytes);
+    assert!(
+        output.bytes >= out_count * 4,
+        "{}: {} bytes, {out_count} values needed",
+        output.name,
+        output.bytes
+    );
 }
 
 #[cfg(test)]
@@ -671,23 +768,84 @@ mod tests {
         ]
     }
 
-    fn expected(
-        case: &Case,
-        x: &HostTensor,
-        w: &HostTensor,
-        b: Option<&HostTensor>,
-        r: Option<&HostTensor>,
-    ) -> HostTensor {
-        let x = if case.relu_input { relu(x) } else { x.clone() };
-        let mut y = conv2d(&x, w, b, case.stride, case.padding);
-        if let Some(r) = r {
-            y = add(&y, r);
-        }
-        if case.relu_output {
-            y = relu(&y);
-        }
-        y
+    /// A case's random tensors (seeded), the reference's output and the tensors on the GPU.
+    struct CaseData {
+        w: HostTensor,
+        want: HostTensor,
+        input: Tensor,
+        bias: Option<Tensor>,
+        residual: Option<Tensor>,
     }
+
+    impl Case {
+        fn shape(&self) -> ImageShape {
+            ImageShape { batch: self.batch as u32, height: self.height as u32, width: self.width as u32 }
+        }
+
+        fn data(&self, gpu: &Gpu, seed: u64) -> CaseData {
+            let x = random_tensor(&[self.batch, self.cin, self.height, self.width], seed, 1.0);
+            let taps = self.cin * self.kernel * self.kernel;
+            // Weights scaled by 1/√taps keep the outputs O(1) at every reduction length.
+            let w = random_tensor(
+                &[self.cout, self.cin, self.kernel, self.kernel],
+                seed + 1,
+                1.0 / (taps as f32).sqrt(),
+            );
+            let b = self.bias.then(|| random_tensor(&[self.cout], seed + 2, 1.0));
+            let out_h = (self.height + 2 * self.padding - self.kernel) / self.stride + 1;
+            let out_w = (self.width + 2 * self.padding - self.kernel) / self.stride + 1;
+            let r =
+                self.residual.then(|| random_tensor(&[self.batch, self.cout, out_h, out_w], seed + 3, 1.0));
+            let mut want = conv2d(
+                &if self.relu_input { relu(&x) } else { x.clone() },
+                &w,
+                b.as_ref(),
+                self.stride,
+                self.padding,
+            );
+            if let Some(r) = &r {
+                want = add(&want, r);
+            }
+            if self.relu_output {
+                want = relu(&want);
+            }
+            CaseData {
+                input: gpu.upload("x", &x.data).unwrap(),
+                bias: b.map(|b| gpu.upload("bias", &b.data).unwrap()),
+                residual: r.map(|r| gpu.upload("residual", &r.data).unwrap()),
+                w,
+                want,
+            }
+        }
+    }
+
+    impl CaseData {
+        fn fusion(&self, case: &Case) -> Fusion<'_> {
+            Fusion {
+                bias: self.bias.as_ref(),
+                relu_input: case.relu_input,
+                relu_output: case.relu_output,
+                residual: self.residual.as_ref(),
+            }
+        }
+
+        /// The case's own weights (texels for the implicit GEMM where the variant has it).
+        fn weights(
+            &self,
+            gpu: &Gpu,
+            kernel: &Convolution,
+            pass: &mut wgpu::ComputePass<'_>,
+            case: &Case,
+        ) -> PackedWeights {
+            let (cout, cin, k) = (case.cout as u32, case.cin as u32, case.kernel as u32);
+            kernel.conv2d_weights(gpu, pass, "w", &self.w.data, cout, cin, k).unwrap()
+        }
+    }
+
+    // f32 sums of up to 588 products (weights O(1/√taps), inputs O(1), so partial sums
+    // O(1)) against f64 sums: rounding grows like √taps·ulp ≈ 1.5e-6 (5e-7 observed).
+    // 5e-6 leaves a margin and still catches a misplaced tap (≳ 1e-2).
+    const CONV_TOLERANCE: f32 = 5e-6;
 
     #[test]
     fn conv2d_matches_the_reference_in_every_variant() {
@@ -695,78 +853,135 @@ mod tests {
         for variant in variants() {
             let kernel = Convolution::with_variant(gpu, variant).unwrap();
             for (i, case) in cases().iter().enumerate() {
-                let seed = 100 * i as u64;
-                let x = random_tensor(&[case.batch, case.cin, case.height, case.width], seed, 1.0);
-                let taps = case.cin * case.kernel * case.kernel;
-                // Weights scaled by 1/√taps keep the outputs O(1) at every reduction length.
-                let w = random_tensor(
-                    &[case.cout, case.cin, case.kernel, case.kernel],
-                    seed + 1,
-                    1.0 / (taps as f32).sqrt(),
-                );
-                let b = case.bias.then(|| random_tensor(&[case.cout], seed + 2, 1.0));
-                let out_h = (case.height + 2 * case.padding - case.kernel) / case.stride + 1;
-                let out_w = (case.width + 2 * case.padding - case.kernel) / case.stride + 1;
-                let r = case
-                    .residual
-                    .then(|| random_tensor(&[case.batch, case.cout, out_h, out_w], seed + 3, 1.0));
-                let want = expected(case, &x, &w, b.as_ref(), r.as_ref());
-
-                let input = gpu.upload("x", &x.data).unwrap();
-                let bias = b.as_ref().map(|b| gpu.upload("bias", &b.data).unwrap());
-                let residual = r.as_ref().map(|r| gpu.upload("residual", &r.data).unwrap());
-                let shape = ImageShape {
-                    batch: case.batch as u32,
-                    height: case.height as u32,
-                    width: case.width as u32,
-                };
-                let fusion = Fusion {
-                    bias: bias.as_ref(),
-                    relu_input: case.relu_input,
-                    relu_output: case.relu_output,
-                    residual: residual.as_ref(),
-                };
+                let data = case.data(gpu, 100 * i as u64);
+                let fusion = data.fusion(case);
                 // Both weight forms: the variant's own (the implicit GEMM's texels for
                 // Subgroups) and convolution.wgsl's packed one (which Subgroups runs with
                 // conv2d_subgroups, its kernel where the texels would not fit).
                 for own in [true, false] {
-                    let output = gpu.zeros("y", want.numel() as u64 * 4).unwrap();
-                    let weight = gpu.upload("w", &w.data).unwrap();
+                    let output = gpu.zeros("y", data.want.numel() as u64 * 4).unwrap();
+                    let weight = gpu.upload("w", &data.w.data).unwrap();
                     run(gpu, |pass| {
                         let (cout, cin, k) = (case.cout as u32, case.cin as u32, case.kernel as u32);
                         let packed = match own {
-                            true => kernel.conv2d_weights(gpu, pass, "w", &w.data, cout, cin, k),
-                            false => kernel.pack_conv2d(gpu, pass, &weight, cout, cin, k),
-                        }
-                        .unwrap();
+                            true => data.weights(gpu, &kernel, pass, case),
+                            false => kernel.pack_conv2d(gpu, pass, &weight, cout, cin, k).unwrap(),
+                        };
                         let gemm = own && variant == ConvVariant::Subgroups && case.cin % 4 == 0;
                         assert_eq!(matches!(packed.weights, ConvWeights::Texels(_)), gemm, "case {i}");
-                        kernel.conv2d(
-                            gpu,
-                            pass,
-                            &packed,
-                            &input,
-                            shape,
-                            case.stride as u32,
-                            case.padding as u32,
-                            &fusion,
-                            &output,
-                        );
+                        let (stride, padding) = (case.stride as u32, case.padding as u32);
+                        kernel
+                            .conv2d(
+                                gpu,
+                                pass,
+                                &packed,
+                                &data.input,
+                                case.shape(),
+                                stride,
+                                padding,
+                                &fusion,
+                                &output,
+                            )
+                            .unwrap();
                     });
-                    // f32 sums of up to 588 products (weights O(1/√taps), inputs O(1), so
-                    // partial sums O(1)) against f64 sums: rounding grows like √taps·ulp ≈
-                    // 1.5e-6 (5e-7 observed). 5e-6 leaves a margin and still catches a
-                    // misplaced tap (≳ 1e-2).
                     assert_close(
                         &format!("{variant:?} case {i}, own weights {own}"),
                         &gpu.read::<f32>(&output).unwrap(),
-                        &want.data,
-                        5e-6,
-                        5e-6,
+                        &data.want.data,
+                        CONV_TOLERANCE,
+                        CONV_TOLERANCE,
                     );
                 }
             }
         }
+    }
+
+    /// The implicit GEMM copies its input into texels as many images at a time as the
+    /// texture holds, into one texture that later convolutions reuse or replace. With a
+    /// texture side of 20 (rows of 16 texels, the widest power of two; 320 texels; at
+    /// most 20 output channels, the weights' texture height), in one pass: a 3x3 / 2
+    /// over 3 images of 2 channel quads x 11 x 9 (198 texels each)
+    /// runs as three chunks of one image (13 rows), each chunk's output and residual
+    /// offset right; a 1x1 over 7 images of 7 x 9 (63 texels) runs as chunks of 5 and 2
+    /// and replaces the texture with one of 20 rows. An image larger than the texture
+    /// (330 texels) is refused with the input's name.
+    #[test]
+    fn gemm_copies_its_input_into_texels_a_chunk_of_images_at_a_time() {
+        let mut gpu = s2smvs_runtime::Gpu::new().unwrap();
+        if !ConvVariant::Subgroups.runs_on(&gpu) {
+            eprintln!("no 8-lane subgroups on {}: nothing to test", gpu.report.name);
+            return;
+        }
+        gpu.limit_texture_side(20);
+        let gpu = &gpu;
+        let kernel = Convolution::with_variant(gpu, ConvVariant::Subgroups).unwrap();
+        let strided = Case {
+            batch: 3,
+            cin: 8,
+            cout: 19,
+            height: 11,
+            width: 9,
+            kernel: 3,
+            stride: 2,
+            padding: 1,
+            bias: true,
+            relu_input: true,
+            residual: true,
+            ..PLAIN
+        };
+        let pointwise = Case {
+            batch: 7,
+            cin: 4,
+            cout: 9,
+            height: 7,
+            width: 9,
+            residual: true,
+            relu_output: true,
+            ..PLAIN
+        };
+        let cases = [strided, pointwise];
+        let data: Vec<_> =
+            cases.iter().enumerate().map(|(i, case)| case.data(gpu, 900 + 10 * i as u64)).collect();
+        let outputs: Vec<_> =
+            data.iter().map(|d| gpu.zeros("y", d.want.numel() as u64 * 4).unwrap()).collect();
+        run(gpu, |pass| {
+            for ((case, data), output) in cases.iter().zip(&data).zip(&outputs) {
+                let packed = data.weights(gpu, &kernel, pass, case);
+                assert!(matches!(packed.weights, ConvWeights::Texels(_)));
+                let (stride, padding) = (case.stride as u32, case.padding as u32);
+                let fusion = data.fusion(case);
+                kernel
+                    .conv2d(gpu, pass, &packed, &data.input, case.shape(), stride, padding, &fusion, output)
+                    .unwrap();
+            }
+        });
+        for (i, (data, output)) in data.iter().zip(&outputs).enumerate() {
+            let got = gpu.read::<f32>(output).unwrap();
+            assert_close(&format!("chunked case {i}"), &got, &data.want.data, CONV_TOLERANCE, CONV_TOLERANCE);
+        }
+        let kept = kernel.input_texels.lock().unwrap();
+        assert_eq!(kept.as_ref().map(|t| (t.width, t.height)), Some((16, 20)));
+        drop(kept);
+
+        let large = Case { batch: 1, cin: 12, cout: 4, height: 11, width: 10, ..PLAIN };
+        let data = large.data(gpu, 990);
+        let output = gpu.zeros("y", data.want.numel() as u64 * 4).unwrap();
+        run(gpu, |pass| {
+            let packed = data.weights(gpu, &kernel, pass, &large);
+            let e = kernel.conv2d(
+                gpu,
+                pass,
+                &packed,
+                &data.input,
+                large.shape(),
+                1,
+                0,
+                &data.fusion(&large),
+                &output,
+            );
+            let e = e.unwrap_err().to_string();
+            assert!(e.contains("`x (one image as texels)`") && e.contains("5280 bytes"), "{e}");
+        });
     }
 
     #[test]
