@@ -12,6 +12,19 @@ pub fn gpu() -> &'static Gpu {
     GPU.get_or_init(|| Gpu::new().expect("a GPU adapter (install mesa-vulkan-drivers for lavapipe)"))
 }
 
+/// A device of its own whose textures are at most `side` texels on a side (to exercise
+/// what splits a texture's worth at a time), or None, saying so, where `variant` does
+/// not run on it.
+pub fn gpu_with_texture_side(variant: impl crate::KernelVariants, side: u32) -> Option<Gpu> {
+    let mut gpu = Gpu::new().expect("a GPU adapter (install mesa-vulkan-drivers for lavapipe)");
+    if !variant.runs_on(&gpu) {
+        eprintln!("{variant:?} does not run on {}: nothing to test", gpu.report.name);
+        return None;
+    }
+    gpu.limit_texture_side(side);
+    Some(gpu)
+}
+
 /// Records `f` into one compute pass, submits it and waits, failing on any GPU error.
 pub fn run(gpu: &Gpu, f: impl FnOnce(&mut wgpu::ComputePass<'_>)) {
     let mut schedule = s2smvs_runtime::Schedule::new(gpu, true);

@@ -907,12 +907,9 @@ mod tests {
     /// (330 texels) is refused with the input's name.
     #[test]
     fn gemm_copies_its_input_into_texels_a_chunk_of_images_at_a_time() {
-        let mut gpu = s2smvs_runtime::Gpu::new().unwrap();
-        if !ConvVariant::Subgroups.runs_on(&gpu) {
-            eprintln!("no 8-lane subgroups on {}: nothing to test", gpu.report.name);
+        let Some(gpu) = test_scenes::gpu_with_texture_side(ConvVariant::Subgroups, 20) else {
             return;
-        }
-        gpu.limit_texture_side(20);
+        };
         let gpu = &gpu;
         let kernel = Convolution::with_variant(gpu, ConvVariant::Subgroups).unwrap();
         let strided = Case {

@@ -769,12 +769,9 @@ pub(crate) mod tests {
     /// each chunk's input and output rows offset right); a 90-row one reuses it.
     #[test]
     fn subgroups_copy_x_into_texels_a_texture_height_at_a_time() {
-        let mut gpu = s2smvs_runtime::Gpu::new().unwrap();
-        if !MatmulVariant::Subgroups.runs_on(&gpu) {
-            eprintln!("no 8-lane subgroups on {}: nothing to test", gpu.report.name);
+        let Some(gpu) = test_scenes::gpu_with_texture_side(MatmulVariant::Subgroups, 64) else {
             return;
-        }
-        gpu.limit_texture_side(64);
+        };
         let gpu = &gpu;
         let kernel = Matmul::with_variant(gpu, MatmulVariant::Subgroups).unwrap();
         let (k, n, skip) = (36, 20, 37);
