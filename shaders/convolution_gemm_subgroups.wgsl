@@ -33,7 +33,8 @@
 // texels:
 //   conv2d_input_texels: 0 params, 1 input [B, Cin, H, W], 8 x_texels_out (the input
 //     texels, written);
-//   conv2d_gemm_subgroups: 0 params, 7 x_texels (the input texels), 6 weight_texels,
+//   conv2d_gemm_subgroups: 0 params, 7 x_texels (the input texels), 6 weight_texels
+//     (both read-only storage textures, for matmul_subgroups' reason),
 //     3 bias [Cout], 4 residual [B, Cout, Ho, Wo], 5 output (rw). One slice, step 1:
 //     the grid is the output.
 // Dispatch: conv2d_input_texels one thread per texel of the chunk,
@@ -99,7 +100,7 @@ fn taps(f: Fields, ky: u32, kx: u32) -> Taps {
 
 // Channels 4c … 4c + 3 of one pixel's tap: a row of X at one K-quad.
 fn image_quad(texel: u32, inside: bool, c: u32) -> vec4<f32> {
-    let v = textureLoad(x_texels, texel_at(texel + c * params.in_height * params.in_width), 0);
+    let v = textureLoad(x_texels, texel_at(texel + c * params.in_height * params.in_width));
     return select(vec4(0.0), v, inside);
 }
 

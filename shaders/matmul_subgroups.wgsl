@@ -19,14 +19,26 @@
 // Zen 3 host: the product ~40% faster; on an earlier AVX-512 host 5–6%, ARCHITECTURE.md).
 // A 16-lane version (lavapipe at 512 bits) measured 8–16% slower (ARCHITECTURE.md).
 //
-// Bindings: those of matmul.wgsl but 1 and 2: X is 7, x_texels [M rows of K/4 rgba32float
-// texels], texel (k, r) = the product's row r of X at 4k … 4k + 3 (as matmul_x_texels
-// writes it; the product's x_row is 0); W is 6, weight_texels [N rows of K/4 texels],
-// texel (k, n) = W[n, 4k … 4k + 3]. Dispatch: one subgroup per 64x64 block of Y
-// (lane l takes columns 8l … 8l + 7 of the block), blocks folded 1D over whole
-// workgroups: ceil(ceil(M/64)·ceil(N/64)·8 / 64) workgroups of 64. The host picks this
-// variant only where the device has subgroups of exactly 8 lanes, consecutive in the
-// workgroup.
+// Two choices cut the instructions llvmpipe (Mesa 22.3, LLVM 15, AVX2) runs per K-quad
+// from 10,520 to 7,799 (read from its JIT code) and made the product ~7% faster on a
+// Zen 3 host (ARCHITECTURE.md):
+// - X and W are bound as read-only storage textures, not sampled ones. A sampled
+//   textureLoad is a call of 152 instructions that looks up the mip level's offsets per
+//   lane, even at level 0; a storage texture read is ~45 instructions inlined (bounds,
+//   the 8 lanes' loads, a transpose).
+// - The multiply-adds run a row of the block at a time (pair_step): with 16 ymm
+//   registers the whole tile lives on the stack, and a row's 8 accumulators and 4 values
+//   of X fit in registers where mac's 16 accumulators and 16 values of X do not (W's
+//   values come from the stack as operands of the multiplies either way).
+//
+// Bindings: those of matmul.wgsl but 1 and 2, and both textures read-only storage: X
+// is 7, x_texels [M rows of K/4 rgba32float texels], texel (k, r) = the product's row r
+// of X at 4k … 4k + 3 (as matmul_x_texels writes it; the product's x_row is 0); W is 6,
+// weight_texels [N rows of K/4 texels], texel (k, n) = W[n, 4k … 4k + 3]. Dispatch: one
+// subgroup per 64x64 block of Y (lane l takes columns 8l … 8l + 7 of the block), blocks
+// folded 1D over whole workgroups: ceil(ceil(M/64)·ceil(N/64)·8 / 64) workgroups of 64.
+// The host picks this variant only where the device has subgroups of exactly 8 lanes,
+// consecutive in the workgroup.
 //
 // matmul_x_texels: rows x_row … x_row + M - 1 of X (binding 1) into rows 0 … M - 1 of
 // x_texels_out (binding 8, the texture the product then reads as 7). One thread per row
@@ -36,8 +48,8 @@ const SUBGROUP_LANES: u32 = 8u;
 const SUBGROUP_ROWS: u32 = 64u;
 const LANE_COLS: u32 = 8u;
 
-@group(0) @binding(6) var weight_texels: texture_2d<f32>;
-@group(0) @binding(7) var x_texels: texture_2d<f32>;
+@group(0) @binding(6) var weight_texels: texture_storage_2d<rgba32float, read>;
+@group(0) @binding(7) var x_texels: texture_storage_2d<rgba32float, read>;
 @group(0) @binding(8) var x_texels_out: texture_storage_2d<rgba32float, write>;
 
 @compute @workgroup_size(WORKGROUP)
@@ -56,13 +68,13 @@ fn matmul_x_texels(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
 
 // W's rows `rows` at K-quad k: column j is row rows[j] (w_quad's layout).
 fn w_texel_quad(rows: vec4<u32>, k: u32) -> mat4x4<f32> {
-    return mat4x4<f32>(textureLoad(weight_texels, vec2(k, rows.x), 0), textureLoad(weight_texels, vec2(k, rows.y), 0),
-                       textureLoad(weight_texels, vec2(k, rows.z), 0), textureLoad(weight_texels, vec2(k, rows.w), 0));
+    return mat4x4<f32>(textureLoad(weight_texels, vec2(k, rows.x)), textureLoad(weight_texels, vec2(k, rows.y)),
+                       textureLoad(weight_texels, vec2(k, rows.z)), textureLoad(weight_texels, vec2(k, rows.w)));
 }
 
 // Row r of X at K-quad k.
 fn x_texel(r: u32, k: u32) -> vec4<f32> {
-    return textureLoad(x_texels, vec2(k, r), 0);
+    return textureLoad(x_texels, vec2(k, r));
 }
 
 // 4 rows x 8 columns of Y (or W's 8 rows at one K-quad): two quads side by side.
@@ -104,8 +116,30 @@ fn shared_rows(low: vec4<f32>, high: vec4<f32>) -> Quads16 {
     return Quads16(lanes_0_to_3(low), lanes_4_to_7(low), lanes_0_to_3(high), lanes_4_to_7(high));
 }
 
+// One row of the block at one K-quad: `a` (4 columns of the row) plus the row's 4 values
+// of X (`x`) times the columns' weights (`wt[i]` the 4 columns at K-component i), summed
+// in mac's order.
+fn row_step(a: vec4<f32>, x: vec4<f32>, wt: mat4x4<f32>) -> vec4<f32> {
+    return fma(vec4(x.w), wt[3], fma(vec4(x.z), wt[2], fma(vec4(x.y), wt[1], fma(vec4(x.x), wt[0], a))));
+}
+
+// mac on both quads, a row at a time (the header says why). The transposes cost nothing:
+// llvmpipe holds every component in a register of its own.
 fn pair_step(acc: Pair, xt: mat4x4<f32>, w: Pair) -> Pair {
-    return Pair(mac(acc.q0, xt, w.q0), mac(acc.q1, xt, w.q1));
+    let a0 = transpose(acc.q0);
+    let a1 = transpose(acc.q1);
+    let x = transpose(xt);
+    let w0 = transpose(w.q0);
+    let w1 = transpose(w.q1);
+    let r00 = row_step(a0[0], x[0], w0);
+    let r10 = row_step(a1[0], x[0], w1);
+    let r01 = row_step(a0[1], x[1], w0);
+    let r11 = row_step(a1[1], x[1], w1);
+    let r02 = row_step(a0[2], x[2], w0);
+    let r12 = row_step(a1[2], x[2], w1);
+    let r03 = row_step(a0[3], x[3], w0);
+    let r13 = row_step(a1[3], x[3], w1);
+    return Pair(transpose(mat4x4(r00, r01, r02, r03)), transpose(mat4x4(r10, r11, r12, r13)));
 }
 
 fn rows16_step(acc: Rows16, x: Quads16, w: Pair) -> Rows16 {

@@ -231,6 +231,10 @@ fn texel_descriptor(
 
 const UPLOADED_TEXELS: wgpu::TextureUsages =
     wgpu::TextureUsages::TEXTURE_BINDING.union(wgpu::TextureUsages::COPY_DST);
+/// 2D texels are also read as read-only storage textures: the subgroup matmul's and
+/// convolution's weights (matmul_subgroups.wgsl says why).
+const UPLOADED_STORAGE_TEXELS: wgpu::TextureUsages =
+    UPLOADED_TEXELS.union(wgpu::TextureUsages::STORAGE_BINDING);
 
 const STORAGE: wgpu::BufferUsages =
     wgpu::BufferUsages::STORAGE.union(wgpu::BufferUsages::COPY_SRC).union(wgpu::BufferUsages::COPY_DST);
@@ -342,9 +346,10 @@ impl Gpu {
             && (1..=self.report.max_texture_side).contains(&height)
     }
 
-    /// `data` (row-major, `height` rows of `4·width` f32) as rgba32float texels.
-    /// Panics unless `data` holds exactly that many values (a program error); refuses a
-    /// side beyond the device's limit ([`Gpu::texels_fit`]) with `TensorTooLarge`.
+    /// `data` (row-major, `height` rows of `4·width` f32) as rgba32float texels, which
+    /// kernels may read sampled or as a read-only storage texture. Panics unless `data`
+    /// holds exactly that many values (a program error); refuses a side beyond the
+    /// device's limit ([`Gpu::texels_fit`]) with `TensorTooLarge`.
     pub fn upload_texels(
         &self,
         name: &str,
@@ -357,7 +362,7 @@ impl Gpu {
         let texture = self.checked(name, || {
             self.device.create_texture_with_data(
                 &self.queue,
-                &texel_descriptor(name, width, height, 1, UPLOADED_TEXELS),
+                &texel_descriptor(name, width, height, 1, UPLOADED_STORAGE_TEXELS),
                 wgpu::util::TextureDataOrder::LayerMajor,
                 bytemuck::cast_slice(data),
             )
