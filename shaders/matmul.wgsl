@@ -101,16 +101,17 @@ fn store_output(row: u32, col: u32, v: f32, bias: f32, scale: f32) {
 // acc += xt-columns times w-rows over one quad of K: acc[j][q] += Σ_k xt[k][q] · w[j][k]
 // for a 4-row quad of X (transposed, so xt[k] holds the 4 rows' k-th values) and a 4-row
 // quad of W. Written as explicit fma chains into the accumulator: `acc += xt * w` would
-// add a separate product and sum.
+// add a separate product and sum. Written as one expression per column, not as a loop
+// updating a `var`: with the loop, llvmpipe (Mesa 22.3, AVX2) spilled each new column and
+// blended it into the old one later, ~25% more stores in the subgroup matmul's K loop
+// (ARCHITECTURE.md).
+fn mac_column(a: vec4<f32>, xt: mat4x4<f32>, w: vec4<f32>) -> vec4<f32> {
+    return fma(xt[3], vec4(w.w), fma(xt[2], vec4(w.z), fma(xt[1], vec4(w.y), fma(xt[0], vec4(w.x), a))));
+}
+
 fn mac(acc: mat4x4<f32>, xt: mat4x4<f32>, w: mat4x4<f32>) -> mat4x4<f32> {
-    var r = acc;
-    for (var j = 0; j < 4; j++) {
-        r[j] = fma(xt[0], vec4(w[j].x), r[j]);
-        r[j] = fma(xt[1], vec4(w[j].y), r[j]);
-        r[j] = fma(xt[2], vec4(w[j].z), r[j]);
-        r[j] = fma(xt[3], vec4(w[j].w), r[j]);
-    }
-    return r;
+    return mat4x4<f32>(mac_column(acc[0], xt, w[0]), mac_column(acc[1], xt, w[1]),
+                       mac_column(acc[2], xt, w[2]), mac_column(acc[3], xt, w[3]));
 }
 
 // 4 consecutive rows starting at `first` of a matrix of `rows` rows; rows past the end

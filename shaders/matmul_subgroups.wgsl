@@ -19,17 +19,17 @@
 // Zen 3 host: the product ~40% faster; on an earlier AVX-512 host 5–6%, ARCHITECTURE.md).
 // A 16-lane version (lavapipe at 512 bits) measured 8–16% slower (ARCHITECTURE.md).
 //
-// Two choices cut the instructions llvmpipe (Mesa 22.3, LLVM 15, AVX2) runs per K-quad
-// from 10,520 to 7,799 (read from its JIT code) and made the product ~7% faster on a
-// Zen 3 host (ARCHITECTURE.md):
+// Two choices shape the K loop for llvmpipe (Mesa 22.3, LLVM 15, AVX2; read from its
+// JIT code, timed on a Zen 3 host, ARCHITECTURE.md):
 // - X and W are bound as read-only storage textures, not sampled ones. A sampled
 //   textureLoad is a call of 152 instructions that looks up the mip level's offsets per
 //   lane, even at level 0; a storage texture read is ~45 instructions inlined (bounds,
 //   the 8 lanes' loads, a transpose).
-// - The multiply-adds run a row of the block at a time (pair_step): with 16 ymm
-//   registers the whole tile lives on the stack, and a row's 8 accumulators and 4 values
-//   of X fit in registers where mac's 16 accumulators and 16 values of X do not (W's
-//   values come from the stack as operands of the multiplies either way).
+// - With 16 ymm registers the 64 x 8 tile lives on the stack, so what counts is how
+//   often each accumulator goes through memory. mac written as one expression per
+//   column (matmul.wgsl) loads and stores each once per K-quad; mac as a loop over a
+//   `var`, or a row at a time through transposes, made LLVM spill the new values and
+//   blend them into the old ones later: 1.3–1.6x the stores.
 //
 // Bindings: those of matmul.wgsl but 1 and 2, and both textures read-only storage: X
 // is 7, x_texels [M rows of K/4 rgba32float texels], texel (k, r) = the product's row r
@@ -116,30 +116,8 @@ fn shared_rows(low: vec4<f32>, high: vec4<f32>) -> Quads16 {
     return Quads16(lanes_0_to_3(low), lanes_4_to_7(low), lanes_0_to_3(high), lanes_4_to_7(high));
 }
 
-// One row of the block at one K-quad: `a` (4 columns of the row) plus the row's 4 values
-// of X (`x`) times the columns' weights (`wt[i]` the 4 columns at K-component i), summed
-// in mac's order.
-fn row_step(a: vec4<f32>, x: vec4<f32>, wt: mat4x4<f32>) -> vec4<f32> {
-    return fma(vec4(x.w), wt[3], fma(vec4(x.z), wt[2], fma(vec4(x.y), wt[1], fma(vec4(x.x), wt[0], a))));
-}
-
-// mac on both quads, a row at a time (the header says why). The transposes cost nothing:
-// llvmpipe holds every component in a register of its own.
 fn pair_step(acc: Pair, xt: mat4x4<f32>, w: Pair) -> Pair {
-    let a0 = transpose(acc.q0);
-    let a1 = transpose(acc.q1);
-    let x = transpose(xt);
-    let w0 = transpose(w.q0);
-    let w1 = transpose(w.q1);
-    let r00 = row_step(a0[0], x[0], w0);
-    let r10 = row_step(a1[0], x[0], w1);
-    let r01 = row_step(a0[1], x[1], w0);
-    let r11 = row_step(a1[1], x[1], w1);
-    let r02 = row_step(a0[2], x[2], w0);
-    let r12 = row_step(a1[2], x[2], w1);
-    let r03 = row_step(a0[3], x[3], w0);
-    let r13 = row_step(a1[3], x[3], w1);
-    return Pair(transpose(mat4x4(r00, r01, r02, r03)), transpose(mat4x4(r10, r11, r12, r13)));
+    return Pair(mac(acc.q0, xt, w.q0), mac(acc.q1, xt, w.q1));
 }
 
 fn rows16_step(acc: Rows16, x: Quads16, w: Pair) -> Rows16 {
