@@ -27,9 +27,9 @@
 //   the 8 lanes' loads, a transpose).
 // - With 16 ymm registers the 64 x 8 tile lives on the stack, so what counts is how
 //   often each accumulator goes through memory. mac written as one expression per
-//   column (matmul.wgsl) loads and stores each once per K-quad; mac as a loop over a
-//   `var`, or a row at a time through transposes, made LLVM spill the new values and
-//   blend them into the old ones later: 1.3–1.6x the stores.
+//   column (matmul.wgsl) stores least; as a loop over a `var`, or a row at a time
+//   through transposes, LLVM spilled the new values and blended them into the old ones
+//   later: 1.3–1.6x the stores in a probe of this loop's shape, and a slower product.
 //
 // Bindings: those of matmul.wgsl but 1 and 2, and both textures read-only storage: X
 // is 7, x_texels [M rows of K/4 rgba32float texels], texel (k, r) = the product's row r
