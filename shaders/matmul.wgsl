@@ -103,8 +103,8 @@ fn store_output(row: u32, col: u32, v: f32, bias: f32, scale: f32) {
 // quad of W. Written as explicit fma chains into the accumulator: `acc += xt * w` would
 // add a separate product and sum. Written as one expression per column, not as a loop
 // updating a `var`: with the loop, llvmpipe (Mesa 22.3, AVX2) spilled each new column and
-// blended it into the old one later, ~25% more stores in the subgroup matmul's K loop
-// (ARCHITECTURE.md).
+// blended it into the old one later, ~25% more stores in a probe of the subgroup matmul's
+// K loop, and that matmul ran slower (ARCHITECTURE.md).
 fn mac_column(a: vec4<f32>, xt: mat4x4<f32>, w: vec4<f32>) -> vec4<f32> {
     return fma(xt[3], vec4(w.w), fma(xt[2], vec4(w.z), fma(xt[1], vec4(w.y), fma(xt[0], vec4(w.x), a))));
 }

@@ -229,12 +229,13 @@ fn texel_descriptor(
     }
 }
 
-const UPLOADED_TEXELS: wgpu::TextureUsages =
+/// Layered texels are sampled (the global cost volume's features).
+const UPLOADED_TEXEL_LAYERS: wgpu::TextureUsages =
     wgpu::TextureUsages::TEXTURE_BINDING.union(wgpu::TextureUsages::COPY_DST);
-/// 2D texels are also read as read-only storage textures: the subgroup matmul's and
+/// 2D texels are read as read-only storage textures: the subgroup matmul's and
 /// convolution's weights (matmul_subgroups.wgsl says why).
-const UPLOADED_STORAGE_TEXELS: wgpu::TextureUsages =
-    UPLOADED_TEXELS.union(wgpu::TextureUsages::STORAGE_BINDING);
+const UPLOADED_TEXELS: wgpu::TextureUsages =
+    wgpu::TextureUsages::STORAGE_BINDING.union(wgpu::TextureUsages::COPY_DST);
 
 const STORAGE: wgpu::BufferUsages =
     wgpu::BufferUsages::STORAGE.union(wgpu::BufferUsages::COPY_SRC).union(wgpu::BufferUsages::COPY_DST);
@@ -347,7 +348,7 @@ impl Gpu {
     }
 
     /// `data` (row-major, `height` rows of `4·width` f32) as rgba32float texels, which
-    /// kernels may read sampled or as a read-only storage texture. Panics unless `data`
+    /// kernels read as a read-only storage texture. Panics unless `data`
     /// holds exactly that many values (a program error); refuses a side beyond the
     /// device's limit ([`Gpu::texels_fit`]) with `TensorTooLarge`.
     pub fn upload_texels(
@@ -362,7 +363,7 @@ impl Gpu {
         let texture = self.checked(name, || {
             self.device.create_texture_with_data(
                 &self.queue,
-                &texel_descriptor(name, width, height, 1, UPLOADED_STORAGE_TEXELS),
+                &texel_descriptor(name, width, height, 1, UPLOADED_TEXELS),
                 wgpu::util::TextureDataOrder::LayerMajor,
                 bytemuck::cast_slice(data),
             )
@@ -400,8 +401,13 @@ impl Gpu {
             return Err(GpuError::TensorTooLarge { name: name.to_string(), bytes, limit });
         }
         let texture = self.checked(name, || {
-            let texture =
-                self.device.create_texture(&texel_descriptor(name, width, height, layers, UPLOADED_TEXELS));
+            let texture = self.device.create_texture(&texel_descriptor(
+                name,
+                width,
+                height,
+                layers,
+                UPLOADED_TEXEL_LAYERS,
+            ));
             let mut encoder =
                 self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(name) });
             let mut first = 0;
