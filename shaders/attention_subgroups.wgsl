@@ -24,17 +24,76 @@
 // Where 28's block pads much more (1369 tokens at 518 x 518: 1568 against 1440), 20
 // costs less, so both are compiled and the host picks per sequence length.
 // Bodies small enough for the L1 instruction cache (8 queries per lane, 1 or 2 keys per
-// step, each lane loading an eighth of every key) measured no faster. Texel K/V made the
-// 2-key one 12% faster, which only brought it level with the 20-query kernel, and that
-// is before the copies of K and V it needs (ARCHITECTURE.md, the llvmpipe facts); with
-// 28 queries it measured no faster at all.
+// step, each lane loading an eighth of every key) measured no faster (ARCHITECTURE.md,
+// the llvmpipe facts).
+// Keys and values come as texels, read-only storage textures that attention_kv_texels
+// fills from k and v before each attention. A storage load on lavapipe (Mesa 22.3, AVX2)
+// is a loop over the lanes that writes each lane's value into the vector through the
+// stack, a store-forwarding stall per component: on a Zen 3 host those loads held ~17%
+// of the 28-query kernel's samples, though each lane loads one key per 8 keys and 224
+// queries. A texel read is inlined and loads the 8 lanes' vec4 whole. With the copy,
+// counted in the same runs, the kernel ran 21–32% faster there (`cargo xtask
+// bench-kernels --only attention`, alternating). (Texel K/V had measured no faster on an
+// AVX-512 host, read as sampled textures, whose fetch is a 152-instruction call.)
 //
-// Bindings: those of attention.wgsl. Dispatch: one subgroup per (sequence, head, 8 query
-// blocks), folded 1D over whole workgroups:
+// Bindings: those of attention.wgsl, and 5 key_texels, 6 value_texels (read-only
+// storage textures of TEXEL_ROW texels a row, K's and V's vec4 in order); the key loop
+// reads the texels, k and v stay bound because the query loads share attention.wgsl's
+// loader. attention_kv_texels: 0 params, 2 k, 3 v, 7 and 8 the same textures (write).
+// Dispatch: attention_kv_texels one thread per vec4 of k, ceil(batches·tokens·heads·
+// HEAD_DIM/4 / 64) workgroups of 64, folded; attention_subgroups one subgroup per
+// (sequence, head, 8 query blocks), folded 1D over whole workgroups:
 // ceil(batches·heads·ceil(ceil(tokens/(4·LANE_GROUPS))/8)·8 / 64) workgroups of 64. The
 // host picks this variant only where the device has subgroups of exactly 8 lanes.
 
 const SUBGROUP_LANES: u32 = 8u;
+
+// K and V as texels, vec4 i of k or v (its [B·N, heads·head_dim] layout) at texel
+// (i % TEXEL_ROW, i / TEXEL_ROW): attention_kv_texels copies them there before each
+// attention. The power-of-two row makes the coordinates a mask and a shift, and a
+// texture of 4096 x 16384 texels holds 1 GiB, past any storage binding.
+const TEXEL_ROW: u32 = 4096u;
+
+@group(0) @binding(5) var key_texels: texture_storage_2d<rgba32float, read>;
+@group(0) @binding(6) var value_texels: texture_storage_2d<rgba32float, read>;
+@group(0) @binding(7) var key_texels_out: texture_storage_2d<rgba32float, write>;
+@group(0) @binding(8) var value_texels_out: texture_storage_2d<rgba32float, write>;
+
+fn texel_of(i: u32) -> vec2<u32> {
+    return vec2(i % TEXEL_ROW, i / TEXEL_ROW);
+}
+
+@compute @workgroup_size(WORKGROUP)
+fn attention_kv_texels(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
+                       @builtin(num_workgroups) groups: vec3<u32>) {
+    let i = thread_index(wid, lid, groups);
+    if (i >= params.batches * params.tokens * params.heads * quads()) {
+        return;
+    }
+    textureStore(key_texels_out, texel_of(i), k[i]);
+    textureStore(value_texels_out, texel_of(i), v[i]);
+}
+
+// `which` (K or V) is a constant at every call, so the branch folds away.
+fn texel_vec(which: u32, at: u32) -> vec4<f32> {
+    if (which == K) { return textureLoad(key_texels, texel_of(at)); }
+    return textureLoad(value_texels, texel_of(at));
+}
+
+fn texel_part(which: u32, at: u32) -> mat4x4<f32> {
+    return mat4x4<f32>(texel_vec(which, at), texel_vec(which, at + 1u), texel_vec(which, at + 2u),
+                       texel_vec(which, at + 3u));
+}
+
+// load_head's head from the texels (parts past HEAD_DIM stay zero).
+fn texel_head(which: u32, at: u32) -> Head {
+    var h: Head;
+    h.part0 = texel_part(which, at);
+    if (HEAD_DIM > 16u) { h.part1 = texel_part(which, at + 4u); }
+    if (HEAD_DIM > 32u) { h.part2 = texel_part(which, at + 8u); }
+    if (HEAD_DIM > 48u) { h.part3 = texel_part(which, at + 12u); }
+    return h;
+}
 
 // subgroupBroadcast takes a constant lane: `lane` must be a constant at every call, so
 // that the switch folds away once the call is inlined.
@@ -163,8 +222,8 @@ fn attention_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_inv
     if (LANE_GROUPS > 6u) { qs.g6 = start_group(first, token + 24u, head); }
     for (var j0 = 0u; j0 < n; j0 += SUBGROUP_LANES) {
         let key = head_offset(first + min(j0 + lane, n - 1u), head);
-        let keys = load_head(K, key);
-        let values = load_head(V, key);
+        let keys = texel_head(K, key);
+        let values = texel_head(V, key);
         qs = attend_quad(qs, keys, values, 0u, j0, n);
         qs = attend_quad(qs, keys, values, 4u, j0, n);
     }

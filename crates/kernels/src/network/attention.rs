@@ -7,7 +7,8 @@
 //! storage binding on its own at 16 base-size views (77 MB each; fused 230 MB). `batches`
 //! independent sequences of `tokens` tokens: frame attention is `batches = V` sequences
 //! of N tokens, global attention one sequence of V·N. Memory beyond the four tensors:
-//! none (the N x N scores are never stored).
+//! none for Registers and Tiled (the N x N scores are never stored); Subgroups keeps a
+//! texel copy of K and V (as large as they are), made by the first attention and reused.
 //!
 //! `head_dim` is a pipeline constant, one of 16, 32, 48, 64 (base 64, the test-sized
 //! model 32), so an [`Attention`] is built for one head size. Variants per adapter
@@ -17,12 +18,17 @@ use super::matmul::{require_elements, ShapeError};
 use crate::shader::Variant;
 use crate::{KernelVariants, Shader};
 use bytemuck::{Pod, Zeroable};
-use s2smvs_runtime::{Gpu, GpuError, Tensor};
+use s2smvs_runtime::{Gpu, GpuError, Tensor, Texels};
+use std::sync::Mutex;
 
 // Mirrors of the WGSL constants that shape the dispatch.
 const QUERIES: u64 = 16;
 const TILE_THREADS: u64 = 64;
 const SUBGROUP_LANES: u64 = 8;
+/// attention_subgroups.wgsl's TEXEL_ROW: the width of the K and V texel textures.
+const TEXEL_ROW: u64 = 4096;
+/// The Subgroups family's copy of K and V into texels.
+const KV_TEXELS: &str = "attention_kv_texels";
 
 /// The head sizes the kernel holds (as 1 to 4 mat4 of 16 values).
 const HEAD_DIMS: [u32; 4] = [16, 32, 48, 64];
@@ -60,6 +66,7 @@ pub enum AttentionVariant {
     /// 20 or 28 queries per lane (Registers' groups of four; picked per sequence length),
     /// with the 8 lanes of a subgroup on one head: each lane loads one of every 8 keys and
     /// values and broadcasts it to the others (CPU rasterisers with 8-lane subgroups).
+    /// K and V are copied into texels first and read from there.
     Subgroups,
 }
 
@@ -114,6 +121,9 @@ pub struct Attention {
     shader: Shader,
     variant: AttentionVariant,
     head_dim: u32,
+    /// Subgroups: the textures K and V are copied into, kept and reused by every
+    /// attention that fits them (the forward's layers all do).
+    kv_texels: Mutex<Option<[Texels; 2]>>,
 }
 
 impl Attention {
@@ -137,12 +147,13 @@ impl Attention {
                     entry,
                     constants: vec![head, ("LANE_GROUPS", (queries / 4) as f64)],
                 })
+                .chain(std::iter::once(Variant { label: KV_TEXELS, entry: KV_TEXELS, constants: vec![head] }))
                 .collect(),
             _ => vec![Variant { label: entry, entry, constants: vec![head] }],
         };
         // lavapipe compiles a pipeline at its first dispatch: one never picked costs nothing.
         let shader = Shader::with_variants(gpu, variant.file(), &variants)?;
-        Ok(Attention { shader, variant, head_dim })
+        Ok(Attention { shader, variant, head_dim, kv_texels: Mutex::new(None) })
     }
 
     pub fn variant(&self) -> AttentionVariant {
@@ -205,10 +216,28 @@ impl Attention {
                 self.shader.dispatch_workgroups(gpu, pass, entry, &bindings, groups);
             }
             AttentionVariant::Subgroups => {
+                // Every key and value is loaded once per 8-lane block of queries, and a
+                // storage load on lavapipe inserts each lane's value through the stack
+                // (attention_subgroups.wgsl), so K and V are read as texels, copied once.
+                let vec4s = rows * width / 4;
+                let mut kv_texels = self.kv_texels.lock().unwrap_or_else(|e| e.into_inner());
+                let [keys, values] = kv_texel_textures(gpu, &mut kv_texels, vec4s.div_ceil(TEXEL_ROW))?;
+                let copy = [
+                    (0, bindings[0].1.clone()),
+                    (2, k.binding()),
+                    (3, v.binding()),
+                    (7, keys.binding()),
+                    (8, values.binding()),
+                ];
+                self.shader.dispatch(gpu, pass, KV_TEXELS, &copy, vec4s);
                 let &(queries, _, label) = subgroup_pipeline(tokens);
                 let subgroups = batches as u64
                     * heads as u64
                     * (tokens as u64).div_ceil(queries as u64).div_ceil(SUBGROUP_LANES);
+                // k and v stay bound: the query loads share attention.wgsl's loader,
+                // which names all three tensors, though the key loop reads the texels.
+                let texels = [(5, keys.binding()), (6, values.binding())];
+                let bindings: Vec<_> = bindings.iter().cloned().chain(texels).collect();
                 self.shader.dispatch(gpu, pass, label, &bindings, subgroups * SUBGROUP_LANES);
             }
         }
@@ -235,6 +264,34 @@ impl Attention {
     }
 }
 
+/// The key and value textures in `textures`, made (or replaced by taller ones) where
+/// there are none yet of `height` rows.
+fn kv_texel_textures<'t>(
+    gpu: &Gpu,
+    textures: &'t mut Option<[Texels; 2]>,
+    height: u64,
+) -> Result<&'t [Texels; 2], ShapeError> {
+    if textures.as_ref().is_none_or(|t| (t[0].height as u64) < height) {
+        let side = gpu.report.max_texture_side as u64;
+        if TEXEL_ROW > side || height > side {
+            return Err(ShapeError {
+                kernel: "attention",
+                message: format!(
+                    "K and V as texels need {TEXEL_ROW}x{height} texels, above the adapter's {side} per side"
+                ),
+            });
+        }
+        let make = |name| {
+            gpu.storage_texels(name, TEXEL_ROW as u32, height as u32)
+                .map_err(|e| ShapeError { kernel: "attention", message: format!("{name}: {e}") })
+        };
+        // The old pair goes first, so that both are never held at once.
+        *textures = None;
+        *textures = Some([make("attention key texels")?, make("attention value texels")?]);
+    }
+    Ok(textures.as_ref().expect("made above"))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -243,32 +300,65 @@ mod tests {
     use s2smvs_network::Tensor as HostTensor;
     use s2smvs_reference::network::scaled_dot_product_attention;
 
+    /// One attention's inputs on the GPU, its output tensor and the reference's output.
+    struct Case {
+        shape: AttentionShape,
+        spread: f32,
+        inputs: [Tensor; 3],
+        out: Tensor,
+        expected: Vec<f32>,
+    }
+
+    impl Case {
+        fn new(gpu: &Gpu, head_dim: u32, shape: AttentionShape, spread: f32) -> Case {
+            let rows = (shape.batches * shape.tokens) as usize;
+            let c = shape.heads as usize * head_dim as usize;
+            // Scores of spread·|q||k|·hd^-0.5: spread 4 makes them reach ±20 and more, so
+            // the running max moves and rescales matter.
+            let part =
+                |seed: u32| -> Vec<f32> { values(rows * c, seed).iter().map(|v| spread * v).collect() };
+            let (q, k, v) = (part(31), part(32), part(33));
+            let inputs =
+                [gpu.upload("q", &q).unwrap(), gpu.upload("k", &k).unwrap(), gpu.upload("v", &v).unwrap()];
+            let out = gpu.zeros("out", (rows * c * 4) as u64).unwrap();
+            let host =
+                |data: Vec<f32>| HostTensor::new([shape.batches as usize, shape.tokens as usize, c], data);
+            let expected =
+                scaled_dot_product_attention(&host(q), &host(k), &host(v), shape.heads as usize).data;
+            Case { shape, spread, inputs, out, expected }
+        }
+
+        fn encode(
+            &self,
+            kernel: &Attention,
+            gpu: &Gpu,
+            pass: &mut wgpu::ComputePass<'_>,
+        ) -> Result<(), ShapeError> {
+            let [q, k, v] = &self.inputs;
+            kernel.encode(gpu, pass, self.shape, q, k, v, &self.out)
+        }
+
+        fn assert_matches(&self, kernel: &Attention, gpu: &Gpu) {
+            // Outputs are convex mixes of values ≤ spread; f32 scores carry ~hd·ulp(|s|),
+            // which moves weights by that factor relatively (|s| ≤ spread²·√hd), and the
+            // sums over N keys add √N·ulp: 2e-5·spread² relative to the values' scale.
+            let spread = self.spread;
+            let tol = 2e-5 * spread * spread.max(1.0) * spread.max(1.0);
+            assert_close(
+                &format!("{:?} d={} {:?} spread {spread}", kernel.variant(), kernel.head_dim(), self.shape),
+                &gpu.read::<f32>(&self.out).unwrap(),
+                &self.expected,
+                tol,
+                tol,
+            );
+        }
+    }
+
     fn check(kernel: &Attention, shape: AttentionShape, spread: f32) {
         let gpu = test_scenes::gpu();
-        let hd = kernel.head_dim() as usize;
-        let rows = (shape.batches * shape.tokens) as usize;
-        let c = shape.heads as usize * hd;
-        // Scores of spread·|q||k|·hd^-0.5: spread 4 makes them reach ±20 and more, so the
-        // running max moves and rescales matter.
-        let part = |seed: u32| -> Vec<f32> { values(rows * c, seed).iter().map(|v| spread * v).collect() };
-        let (q, k, v) = (part(31), part(32), part(33));
-        let (gq, gk, gv) =
-            (gpu.upload("q", &q).unwrap(), gpu.upload("k", &k).unwrap(), gpu.upload("v", &v).unwrap());
-        let out = gpu.zeros("out", (rows * c * 4) as u64).unwrap();
-        run(gpu, |pass| kernel.encode(gpu, pass, shape, &gq, &gk, &gv, &out).unwrap());
-        let host = |data: Vec<f32>| HostTensor::new([shape.batches as usize, shape.tokens as usize, c], data);
-        let expected = scaled_dot_product_attention(&host(q), &host(k), &host(v), shape.heads as usize).data;
-        // Outputs are convex mixes of values ≤ spread; f32 scores carry ~hd·ulp(|s|),
-        // which moves weights by that factor relatively (|s| ≤ spread²·√hd), and the sums
-        // over N keys add √N·ulp: 2e-5·spread² relative to the values' scale.
-        let tol = 2e-5 * spread * spread.max(1.0) * spread.max(1.0);
-        assert_close(
-            &format!("{:?} d={hd} {shape:?} spread {spread}", kernel.variant()),
-            &gpu.read::<f32>(&out).unwrap(),
-            &expected,
-            tol,
-            tol,
-        );
+        let case = Case::new(gpu, kernel.head_dim(), shape, spread);
+        run(gpu, |pass| case.encode(kernel, gpu, pass).unwrap());
+        case.assert_matches(kernel, gpu);
     }
 
     /// The queries per lane the Subgroups kernel takes on sequences of `tokens`.
@@ -328,6 +418,53 @@ mod tests {
                 check(&kernel, AttentionShape { batches: 2, tokens: 45, heads: 3 }, 2.0);
             }
         }
+    }
+
+    /// Subgroups copies K and V into one pair of texel textures that later attentions
+    /// reuse. In one pass: 45 tokens x 3 heads of 32 (540 texels, one row of 4096) make
+    /// them; 3 x 169 tokens x 4 heads (16,224 texels: three whole rows and part of a
+    /// fourth) replace them with four-row ones; 2 x 97 x 2 heads reuse those.
+    #[test]
+    fn subgroups_copy_k_and_v_into_texels_that_later_attentions_reuse() {
+        let gpu = test_scenes::gpu();
+        if !AttentionVariant::Subgroups.runs_on(gpu) {
+            eprintln!("no 8-lane subgroups on {}: nothing to test", gpu.report.name);
+            return;
+        }
+        let kernel = Attention::with_variant(gpu, 32, AttentionVariant::Subgroups).unwrap();
+        let shapes = [(1, 45, 3), (3, 169, 4), (2, 97, 2)];
+        let cases: Vec<Case> = shapes
+            .iter()
+            .map(|&(batches, tokens, heads)| {
+                Case::new(gpu, 32, AttentionShape { batches, tokens, heads }, 2.0)
+            })
+            .collect();
+        run(gpu, |pass| {
+            for case in &cases {
+                case.encode(&kernel, gpu, pass).unwrap();
+            }
+        });
+        for case in &cases {
+            case.assert_matches(&kernel, gpu);
+        }
+        let textures = kernel.kv_texels.lock().unwrap();
+        let sides: Vec<_> = textures.iter().flatten().map(|t| (t.width, t.height)).collect();
+        assert_eq!(sides, [(4096, 4), (4096, 4)]);
+    }
+
+    /// A device whose textures are narrower than the texel rows K and V are copied into
+    /// refuses the Subgroups attention with both sides, before it dispatches anything.
+    #[test]
+    fn subgroups_refuse_textures_narrower_than_a_texel_row() {
+        let Some(gpu) = test_scenes::gpu_with_texture_side(AttentionVariant::Subgroups, 2048) else {
+            return;
+        };
+        let kernel = Attention::with_variant(&gpu, 32, AttentionVariant::Subgroups).unwrap();
+        let case = Case::new(&gpu, 32, AttentionShape { batches: 1, tokens: 9, heads: 1 }, 1.0);
+        run(&gpu, |pass| {
+            let e = case.encode(&kernel, &gpu, pass).unwrap_err();
+            assert!(e.message.contains("4096x1 texels") && e.message.contains("2048 per side"), "{e}");
+        });
     }
 
     /// The base model's sequences take 28 queries per lane (frames of 1564 tokens, with
