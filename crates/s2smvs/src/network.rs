@@ -35,7 +35,7 @@ use s2smvs_kernels::network::convolution::{
 };
 use s2smvs_kernels::network::elementwise::{Elementwise, OutputMaps};
 use s2smvs_kernels::network::layout::{Layout, Strides, TokenShape};
-use s2smvs_kernels::network::matmul::{Epilogue, Matmul, MatmulShape, MatmulWeight, RowOffsets};
+use s2smvs_kernels::network::matmul::{Epilogue, Matmul, MatmulShape, MatmulWeight, Product, RowOffsets};
 use s2smvs_kernels::network::normalization::{HeadShape, NormAffine, Normalization, Rope};
 use s2smvs_kernels::network::pooling::Pooling;
 use s2smvs_kernels::network::resample::Resample;
@@ -464,6 +464,11 @@ impl Linear {
             .map_err(|e| shape_error("linear", e))
     }
 
+    /// This layer as one of the products [`Matmul::encode_products`] runs on a shared x.
+    pub fn product<'a>(&'a self, epilogue: Epilogue<'a>, y: &'a Tensor) -> Product<'a> {
+        Product { cols: self.out_features, weight: &self.weight, bias: self.bias.as_ref(), epilogue, y }
+    }
+
     /// `epilogue(x Wᵀ + b)` into a new tensor (`Store` or `Gelu`).
     pub fn forward(
         &self,
@@ -618,10 +623,21 @@ impl Attention {
         x: &Tokens,
         rope: Option<(u32, u32)>,
     ) -> Result<[Tokens; 3], EngineError> {
-        let query = self.q.forward(gpu, k, pass, x, Epilogue::Store)?;
-        let key = self.k.forward(gpu, k, pass, x, Epilogue::Store)?;
-        let value = self.v.forward(gpu, k, pass, x, Epilogue::Store)?;
         let c = x.shape.channels;
+        let output = |l: &Linear| {
+            assert_eq!(c, l.in_features, "linear input width");
+            Tokens::output(gpu, "linear out", x.shape.batch, x.shape.tokens, l.out_features)
+        };
+        let (query, key, value) = (output(&self.q)?, output(&self.k)?, output(&self.v)?);
+        // One copy of x into texels for the three (Matmul::encode_products).
+        let products = [
+            self.q.product(Epilogue::Store, &query.tensor),
+            self.k.product(Epilogue::Store, &key.tensor),
+            self.v.product(Epilogue::Store, &value.tensor),
+        ];
+        k.matmul
+            .encode_products(gpu, pass, x.rows(), c, RowOffsets::default(), &x.tensor, &products)
+            .map_err(|e| shape_error("linear", e))?;
         let shape = HeadShape { tokens: x.rows(), heads: self.heads, head_dim: c / self.heads };
         let rope = rope.map(|(h, w)| Rope {
             tokens_per_frame: h * w,

@@ -384,7 +384,96 @@ impl Matmul {
         epilogue: Epilogue<'_>,
         y: &Tensor,
     ) -> Result<(), ShapeError> {
-        let MatmulShape { rows, inner, cols } = shape;
+        let product = Product { cols: shape.cols, weight, bias, epilogue, y };
+        self.encode_products(gpu, pass, shape.rows, shape.inner, offsets, x, &[product])
+    }
+
+    /// Several products of the same rows of `x` (`rows` of `inner` from row `offsets.x`),
+    /// each into rows `offsets.y ..` of its own `y`: the q, k and v Linear layers of an
+    /// attention. Subgroups copies those rows of X into texels once for all of them.
+    #[allow(clippy::too_many_arguments)]
+    pub fn encode_products(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        rows: u32,
+        inner: u32,
+        offsets: RowOffsets,
+        x: &Tensor,
+        products: &[Product<'_>],
+    ) -> Result<(), ShapeError> {
+        // Every product is checked before any is dispatched.
+        let plans = products
+            .iter()
+            .map(|p| self.plan(gpu, rows, inner, offsets, x, p))
+            .collect::<Result<Vec<_>, _>>()?;
+        let plans: Vec<Plan<'_>> = plans.into_iter().flatten().collect();
+        let (texel_plans, other_plans): (Vec<_>, Vec<_>) =
+            plans.iter().partition(|p| p.kernel == MatmulVariant::Subgroups);
+        if !texel_plans.is_empty() {
+            // X goes into texels at most a texture's height of rows at a time.
+            let side = gpu.report.max_texture_side;
+            let mut textures = self.x_texels.lock().unwrap_or_else(|e| e.into_inner());
+            for first in (0..rows).step_by(side as usize) {
+                let chunk = side.min(rows - first);
+                let texels = x_texels(gpu, &mut textures, inner / 4, chunk)?;
+                let copy = MatmulParams {
+                    rows: chunk,
+                    inner,
+                    cols: 0,
+                    x_row: offsets.x + first,
+                    y_row: 0,
+                    _pad: [0; 3],
+                };
+                let copy = gpu.uniform("matmul x texels", &copy);
+                let copy_bindings = [(0, copy.as_entire_binding()), (1, x.binding()), (8, texels.binding())];
+                self.shader.dispatch(gpu, pass, X_TEXELS, &copy_bindings, chunk as u64);
+                for plan in &texel_plans {
+                    let MatmulWeight::Texels(w) = plan.product.weight else {
+                        unreachable!("Subgroups is planned for texel weights only")
+                    };
+                    let cols = plan.product.cols;
+                    let p = MatmulParams {
+                        rows: chunk,
+                        inner,
+                        cols,
+                        x_row: 0,
+                        y_row: offsets.y + first,
+                        _pad: [0; 3],
+                    };
+                    let params = gpu.uniform("matmul", &p);
+                    let bindings = [
+                        (0, params.as_entire_binding()),
+                        (7, texels.binding()),
+                        (6, w.binding()),
+                        (3, plan.bias.clone()),
+                        (4, plan.gamma.clone()),
+                        (5, plan.product.y.binding()),
+                    ];
+                    let blocks =
+                        (chunk as u64).div_ceil(SUBGROUP_BLOCK) * (cols as u64).div_ceil(SUBGROUP_BLOCK);
+                    self.shader.dispatch(gpu, pass, plan.entry, &bindings, blocks * SUBGROUP_LANES);
+                }
+            }
+        }
+        for plan in other_plans {
+            self.dispatch_storage(gpu, pass, rows, inner, offsets, x, plan)?;
+        }
+        Ok(())
+    }
+
+    /// Checks one product of [`Matmul::encode_products`] and picks its kernel and
+    /// pipeline; None where it has no output.
+    fn plan<'p>(
+        &'p self,
+        gpu: &Gpu,
+        rows: u32,
+        inner: u32,
+        offsets: RowOffsets,
+        x: &Tensor,
+        product: &'p Product<'p>,
+    ) -> Result<Option<Plan<'p>>, ShapeError> {
+        let cols = product.cols;
         if !inner.is_multiple_of(4) {
             return Err(ShapeError {
                 kernel: "matmul",
@@ -392,6 +481,7 @@ impl Matmul {
             });
         }
         let (m, k, n) = (rows as u64, inner as u64, cols as u64);
+        let Product { cols: _, weight, bias, epilogue, y } = *product;
         require_elements("matmul", x, (offsets.x as u64 + m) * k, "x [M, K] from its row offset")?;
         // The kernel that runs: Subgroups reads texel weights, and runs its Registers
         // fallback on storage ones.
@@ -447,7 +537,7 @@ impl Matmul {
             }
         }
         if m == 0 || n == 0 {
-            return Ok(());
+            return Ok(None);
         }
         let tiles = [n.div_ceil(TILE), m.div_ceil(TILE)];
         let limit = gpu.report.max_workgroups_per_dimension as u64;
@@ -461,51 +551,26 @@ impl Matmul {
         let gamma = gamma.unwrap_or(&self.unused).binding();
         let fusion =
             FUSIONS.iter().position(|f| *f == flags).expect("every epilogue combination is compiled");
-        let entry = kernel.labels()[fusion];
-        // The kernel is Subgroups only for texel weights.
-        if let (MatmulVariant::Subgroups, MatmulWeight::Texels(w)) = (kernel, weight) {
-            // X goes into texels at most a texture's height of rows at a time.
-            let side = gpu.report.max_texture_side;
-            let mut textures = self.x_texels.lock().unwrap_or_else(|e| e.into_inner());
-            for first in (0..rows).step_by(side as usize) {
-                let chunk = side.min(rows - first);
-                let texels = x_texels(gpu, &mut textures, inner / 4, chunk)?;
-                let copy = MatmulParams {
-                    rows: chunk,
-                    inner,
-                    cols,
-                    x_row: offsets.x + first,
-                    y_row: 0,
-                    _pad: [0; 3],
-                };
-                let copy = gpu.uniform("matmul x texels", &copy);
-                let copy_bindings = [(0, copy.as_entire_binding()), (1, x.binding()), (8, texels.binding())];
-                self.shader.dispatch(gpu, pass, X_TEXELS, &copy_bindings, chunk as u64);
-                let p = MatmulParams {
-                    rows: chunk,
-                    inner,
-                    cols,
-                    x_row: 0,
-                    y_row: offsets.y + first,
-                    _pad: [0; 3],
-                };
-                let params = gpu.uniform("matmul", &p);
-                let bindings = [
-                    (0, params.as_entire_binding()),
-                    (7, texels.binding()),
-                    (6, w.binding()),
-                    (3, bias.clone()),
-                    (4, gamma.clone()),
-                    (5, y.binding()),
-                ];
-                let blocks = (chunk as u64).div_ceil(SUBGROUP_BLOCK) * n.div_ceil(SUBGROUP_BLOCK);
-                self.shader.dispatch(gpu, pass, entry, &bindings, blocks * SUBGROUP_LANES);
-            }
-            return Ok(());
-        }
+        Ok(Some(Plan { product, kernel, entry: kernel.labels()[fusion], bias, gamma }))
+    }
+
+    /// A planned product whose X is read from its storage buffer (Registers, Tiled).
+    #[allow(clippy::too_many_arguments)]
+    fn dispatch_storage(
+        &self,
+        gpu: &Gpu,
+        pass: &mut wgpu::ComputePass<'_>,
+        rows: u32,
+        inner: u32,
+        offsets: RowOffsets,
+        x: &Tensor,
+        plan: &Plan<'_>,
+    ) -> Result<(), ShapeError> {
+        let cols = plan.product.cols;
+        let (m, n) = (rows as u64, cols as u64);
         let p = MatmulParams { rows, inner, cols, x_row: offsets.x, y_row: offsets.y, _pad: [0; 3] };
         let params = gpu.uniform("matmul", &p);
-        let weight_binding = match weight {
+        let weight_binding = match plan.product.weight {
             MatmulWeight::Buffer(w) => (2, w.binding()),
             MatmulWeight::Texels(t) => (6, t.binding()),
         };
@@ -513,18 +578,19 @@ impl Matmul {
             (0, params.as_entire_binding()),
             (1, x.binding()),
             weight_binding,
-            (3, bias),
-            (4, gamma),
-            (5, y.binding()),
+            (3, plan.bias.clone()),
+            (4, plan.gamma.clone()),
+            (5, plan.product.y.binding()),
         ];
-        match kernel {
+        let entry = plan.entry;
+        match plan.kernel {
             MatmulVariant::Registers => {
                 let shader = match self.variant {
                     MatmulVariant::Subgroups => self.fallback.get().ok_or_else(|| ShapeError {
                         kernel: "matmul",
                         message: format!(
                             "`{}` is a storage weight for the Subgroups variant: upload it with Matmul::upload_weight",
-                            weight.name()
+                            plan.product.weight.name()
                         ),
                     })?,
                     _ => &self.shader,
@@ -533,13 +599,34 @@ impl Matmul {
                 shader.dispatch(gpu, pass, entry, &bindings, blocks);
             }
             MatmulVariant::Tiled => {
-                let groups = [tiles[0] as u32, tiles[1] as u32, 1];
+                let groups = [n.div_ceil(TILE) as u32, m.div_ceil(TILE) as u32, 1];
                 self.shader.dispatch_workgroups(gpu, pass, entry, &bindings, groups);
             }
-            MatmulVariant::Subgroups => unreachable!("dispatched above"),
+            MatmulVariant::Subgroups => unreachable!("dispatched from texels"),
         }
         Ok(())
     }
+}
+
+/// One product of [`Matmul::encode_products`]: `y [M, cols] = epilogue(x · weightᵀ +
+/// bias)`.
+#[derive(Clone, Copy)]
+pub struct Product<'a> {
+    pub cols: u32,
+    pub weight: &'a MatmulWeight,
+    pub bias: Option<&'a Tensor>,
+    pub epilogue: Epilogue<'a>,
+    pub y: &'a Tensor,
+}
+
+/// A checked product: the kernel and pipeline that run it and what fills its bias and
+/// gamma bindings.
+struct Plan<'p> {
+    product: &'p Product<'p>,
+    kernel: MatmulVariant,
+    entry: &'static str,
+    bias: wgpu::BindingResource<'p>,
+    gamma: wgpu::BindingResource<'p>,
 }
 
 /// The texture of `textures` of `width` texels, made (or replaced by one of `rows` rows)
@@ -803,6 +890,63 @@ pub(crate) mod tests {
         }
         let textures = kernel.x_texels.lock().unwrap();
         assert_eq!(textures.iter().map(|t| (t.width, t.height)).collect::<Vec<_>>(), [(9, 64)]);
+    }
+
+    /// Three products of the same 150 rows of x (from row 37) with their own widths,
+    /// biases and outputs, as the q, k and v layers run: on every variant, and on
+    /// Subgroups with a texture side of 64, where each of the three 64-, 64- and 22-row
+    /// chunks of X is copied into texels once and feeds all three products.
+    #[test]
+    fn products_on_a_shared_x_match_the_reference() {
+        let small_textures = test_scenes::gpu_with_texture_side(MatmulVariant::Subgroups, 64);
+        let mut runs: Vec<(&Gpu, Matmul)> = kernels().into_iter().map(|m| (test_scenes::gpu(), m)).collect();
+        if let Some(gpu) = &small_textures {
+            runs.push((gpu, Matmul::with_variant(gpu, MatmulVariant::Subgroups).unwrap()));
+        }
+        let (m, k, skip) = (150, 36, 37);
+        let cases = [Case::new(m, k, 20), Case::new(m, k, 40), Case::new(m, k, 8)];
+        for (gpu, kernel) in &runs {
+            let mut x = values(skip as usize * k as usize, 8);
+            x.extend(&cases[0].x);
+            let x = gpu.upload("x", &x).unwrap();
+            let tensors: Vec<_> = cases
+                .iter()
+                .map(|case| {
+                    let MatmulShape { inner, cols, .. } = case.shape;
+                    let w = kernel.upload_weight(gpu, "weight", &case.weight, cols, inner).unwrap();
+                    let b = gpu.upload("bias", &case.bias).unwrap();
+                    (w, b, gpu.zeros("y", 4 * case.product().len() as u64).unwrap())
+                })
+                .collect();
+            let products: Vec<Product<'_>> = cases
+                .iter()
+                .zip(&tensors)
+                .map(|(case, (w, b, y))| Product {
+                    cols: case.shape.cols,
+                    weight: w,
+                    bias: Some(b),
+                    epilogue: Epilogue::Store,
+                    y,
+                })
+                .collect();
+            let at = RowOffsets { x: skip, y: 0 };
+            run(gpu, |pass| kernel.encode_products(gpu, pass, m, k, at, &x, &products).unwrap());
+            // As every_epilogue_matches_the_reference_on_awkward_sizes (K = 36).
+            let tol = 2e-5 * (k as f32).sqrt();
+            for (case, (_, _, y)) in cases.iter().zip(&tensors) {
+                let what = format!(
+                    "{:?} N = {} (texture side {})",
+                    kernel.variant(),
+                    case.shape.cols,
+                    gpu.report.max_texture_side
+                );
+                assert_close(&what, &gpu.read::<f32>(y).unwrap(), &case.product(), tol, tol);
+            }
+        }
+        if let Some((_, kernel)) = runs.last().filter(|_| small_textures.is_some()) {
+            let textures = kernel.x_texels.lock().unwrap();
+            assert_eq!(textures.iter().map(|t| (t.width, t.height)).collect::<Vec<_>>(), [(9, 64)]);
+        }
     }
 
     /// A weight with more rows (N) than the device's texture side stays in storage, and
