@@ -12,13 +12,27 @@ pub fn gpu() -> &'static Gpu {
     GPU.get_or_init(|| Gpu::new().expect("a GPU adapter (install mesa-vulkan-drivers for lavapipe)"))
 }
 
+/// Whether `variant` runs on `gpu`, saying so where it does not (its tests then have
+/// nothing to test).
+fn runs(variant: impl crate::KernelVariants, gpu: &Gpu) -> bool {
+    let runs = variant.runs_on(gpu);
+    if !runs {
+        eprintln!("{variant:?} does not run on {}: nothing to test", gpu.report.name);
+    }
+    runs
+}
+
+/// The shared device, or None, saying so, where `variant` does not run on it.
+pub fn gpu_running(variant: impl crate::KernelVariants) -> Option<&'static Gpu> {
+    Some(gpu()).filter(|gpu| runs(variant, gpu))
+}
+
 /// A device of its own whose textures are at most `side` texels on a side (to exercise
 /// what splits a texture's worth at a time), or None, saying so, where `variant` does
 /// not run on it.
 pub fn gpu_with_texture_side(variant: impl crate::KernelVariants, side: u32) -> Option<Gpu> {
     let mut gpu = Gpu::new().expect("a GPU adapter (install mesa-vulkan-drivers for lavapipe)");
-    if !variant.runs_on(&gpu) {
-        eprintln!("{variant:?} does not run on {}: nothing to test", gpu.report.name);
+    if !runs(variant, &gpu) {
         return None;
     }
     gpu.limit_texture_side(side);

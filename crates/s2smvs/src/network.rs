@@ -469,6 +469,12 @@ impl Linear {
         Product { cols: self.out_features, weight: &self.weight, bias: self.bias.as_ref(), epilogue, y }
     }
 
+    /// A new tensor for this layer's output on `x`.
+    fn output(&self, gpu: &Gpu, x: &Tokens) -> Result<Tokens, GpuError> {
+        assert_eq!(x.shape.channels, self.in_features, "linear input width");
+        Tokens::output(gpu, "linear out", x.shape.batch, x.shape.tokens, self.out_features)
+    }
+
     /// `epilogue(x Wᵀ + b)` into a new tensor (`Store` or `Gelu`).
     pub fn forward(
         &self,
@@ -478,8 +484,7 @@ impl Linear {
         x: &Tokens,
         epilogue: Epilogue<'_>,
     ) -> Result<Tokens, EngineError> {
-        assert_eq!(x.shape.channels, self.in_features, "linear input width");
-        let y = Tokens::output(gpu, "linear out", x.shape.batch, x.shape.tokens, self.out_features)?;
+        let y = self.output(gpu, x)?;
         self.encode(gpu, k, pass, x.rows(), RowOffsets::default(), &x.tensor, epilogue, &y.tensor)?;
         Ok(y)
     }
@@ -624,11 +629,7 @@ impl Attention {
         rope: Option<(u32, u32)>,
     ) -> Result<[Tokens; 3], EngineError> {
         let c = x.shape.channels;
-        let output = |l: &Linear| {
-            assert_eq!(c, l.in_features, "linear input width");
-            Tokens::output(gpu, "linear out", x.shape.batch, x.shape.tokens, l.out_features)
-        };
-        let (query, key, value) = (output(&self.q)?, output(&self.k)?, output(&self.v)?);
+        let (query, key, value) = (self.q.output(gpu, x)?, self.k.output(gpu, x)?, self.v.output(gpu, x)?);
         // One copy of x into texels for the three (Matmul::encode_products).
         let products = [
             self.q.product(Epilogue::Store, &query.tensor),

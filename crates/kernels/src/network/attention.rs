@@ -223,7 +223,7 @@ impl Attention {
                 let mut kv_texels = self.kv_texels.lock().unwrap_or_else(|e| e.into_inner());
                 let [keys, values] = kv_texel_textures(gpu, &mut kv_texels, vec4s.div_ceil(TEXEL_ROW))?;
                 let copy = [
-                    (0, bindings[0].1.clone()),
+                    (0, params.as_entire_binding()),
                     (2, k.binding()),
                     (3, v.binding()),
                     (7, keys.binding()),
@@ -426,11 +426,9 @@ mod tests {
     /// fourth) replace them with four-row ones; 2 x 97 x 2 heads reuse those.
     #[test]
     fn subgroups_copy_k_and_v_into_texels_that_later_attentions_reuse() {
-        let gpu = test_scenes::gpu();
-        if !AttentionVariant::Subgroups.runs_on(gpu) {
-            eprintln!("no 8-lane subgroups on {}: nothing to test", gpu.report.name);
+        let Some(gpu) = test_scenes::gpu_running(AttentionVariant::Subgroups) else {
             return;
-        }
+        };
         let kernel = Attention::with_variant(gpu, 32, AttentionVariant::Subgroups).unwrap();
         let shapes = [(1, 45, 3), (3, 169, 4), (2, 97, 2)];
         let cases: Vec<Case> = shapes

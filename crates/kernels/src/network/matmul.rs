@@ -402,11 +402,9 @@ impl Matmul {
         x: &Tensor,
         products: &[Product<'_>],
     ) -> Result<(), ShapeError> {
+        let shared = SharedX { x, rows, inner, offsets };
         // Every product is checked before any is dispatched.
-        let plans = products
-            .iter()
-            .map(|p| self.plan(gpu, rows, inner, offsets, x, p))
-            .collect::<Result<Vec<_>, _>>()?;
+        let plans = products.iter().map(|p| self.plan(gpu, &shared, p)).collect::<Result<Vec<_>, _>>()?;
         let plans: Vec<Plan<'_>> = plans.into_iter().flatten().collect();
         let (texel_plans, other_plans): (Vec<_>, Vec<_>) =
             plans.iter().partition(|p| p.kernel == MatmulVariant::Subgroups);
@@ -457,7 +455,7 @@ impl Matmul {
             }
         }
         for plan in other_plans {
-            self.dispatch_storage(gpu, pass, rows, inner, offsets, x, plan)?;
+            self.dispatch_storage(gpu, pass, &shared, plan)?;
         }
         Ok(())
     }
@@ -467,12 +465,10 @@ impl Matmul {
     fn plan<'p>(
         &'p self,
         gpu: &Gpu,
-        rows: u32,
-        inner: u32,
-        offsets: RowOffsets,
-        x: &Tensor,
+        shared: &SharedX<'_>,
         product: &'p Product<'p>,
     ) -> Result<Option<Plan<'p>>, ShapeError> {
+        let SharedX { x, rows, inner, offsets } = *shared;
         let cols = product.cols;
         if !inner.is_multiple_of(4) {
             return Err(ShapeError {
@@ -555,17 +551,14 @@ impl Matmul {
     }
 
     /// A planned product whose X is read from its storage buffer (Registers, Tiled).
-    #[allow(clippy::too_many_arguments)]
     fn dispatch_storage(
         &self,
         gpu: &Gpu,
         pass: &mut wgpu::ComputePass<'_>,
-        rows: u32,
-        inner: u32,
-        offsets: RowOffsets,
-        x: &Tensor,
+        shared: &SharedX<'_>,
         plan: &Plan<'_>,
     ) -> Result<(), ShapeError> {
+        let SharedX { x, rows, inner, offsets } = *shared;
         let cols = plan.product.cols;
         let (m, n) = (rows as u64, cols as u64);
         let p = MatmulParams { rows, inner, cols, x_row: offsets.x, y_row: offsets.y, _pad: [0; 3] };
@@ -617,6 +610,15 @@ pub struct Product<'a> {
     pub bias: Option<&'a Tensor>,
     pub epilogue: Epilogue<'a>,
     pub y: &'a Tensor,
+}
+
+/// The rows of X that the products of [`Matmul::encode_products`] share.
+#[derive(Clone, Copy)]
+struct SharedX<'a> {
+    x: &'a Tensor,
+    rows: u32,
+    inner: u32,
+    offsets: RowOffsets,
 }
 
 /// A checked product: the kernel and pipeline that run it and what fills its bias and
@@ -898,14 +900,9 @@ pub(crate) mod tests {
     /// chunks of X is copied into texels once and feeds all three products.
     #[test]
     fn products_on_a_shared_x_match_the_reference() {
-        let small_textures = test_scenes::gpu_with_texture_side(MatmulVariant::Subgroups, 64);
-        let mut runs: Vec<(&Gpu, Matmul)> = kernels().into_iter().map(|m| (test_scenes::gpu(), m)).collect();
-        if let Some(gpu) = &small_textures {
-            runs.push((gpu, Matmul::with_variant(gpu, MatmulVariant::Subgroups).unwrap()));
-        }
         let (m, k, skip) = (150, 36, 37);
         let cases = [Case::new(m, k, 20), Case::new(m, k, 40), Case::new(m, k, 8)];
-        for (gpu, kernel) in &runs {
+        let check = |gpu: &Gpu, kernel: &Matmul| {
             let mut x = values(skip as usize * k as usize, 8);
             x.extend(&cases[0].x);
             let x = gpu.upload("x", &x).unwrap();
@@ -942,22 +939,37 @@ pub(crate) mod tests {
                 );
                 assert_close(&what, &gpu.read::<f32>(y).unwrap(), &case.product(), tol, tol);
             }
+        };
+        for kernel in kernels() {
+            check(test_scenes::gpu(), &kernel);
         }
-        if let Some((_, kernel)) = runs.last().filter(|_| small_textures.is_some()) {
-            let textures = kernel.x_texels.lock().unwrap();
-            assert_eq!(textures.iter().map(|t| (t.width, t.height)).collect::<Vec<_>>(), [(9, 64)]);
+        let Some(gpu) = test_scenes::gpu_with_texture_side(MatmulVariant::Subgroups, 64) else {
+            return;
+        };
+        let kernel = Matmul::with_variant(&gpu, MatmulVariant::Subgroups).unwrap();
+        let counted = gpu.start_kernel_profile().is_ok();
+        check(&gpu, &kernel);
+        let textures = kernel.x_texels.lock().unwrap();
+        assert_eq!(textures.iter().map(|t| (t.width, t.height)).collect::<Vec<_>>(), [(9, 64)]);
+        if !counted {
+            eprintln!("no timestamps inside passes on {}: dispatches not counted", gpu.report.name);
+            return;
         }
+        let (profile, _) = gpu.take_kernel_profile();
+        let dispatches = |pipeline: &str| {
+            profile.iter().filter(|t| t.pipeline == pipeline).map(|t| t.dispatches).sum::<u64>()
+        };
+        assert_eq!(dispatches(X_TEXELS), 3, "one copy per chunk: {profile:?}");
+        assert_eq!(dispatches("matmul_subgroups +bias"), 9, "three products per chunk: {profile:?}");
     }
 
     /// A weight with more rows (N) than the device's texture side stays in storage, and
     /// Subgroups runs its Registers fallback on it, with the same results.
     #[test]
     fn subgroups_on_a_weight_taller_than_a_texture_runs_the_registers_kernel() {
-        let gpu = test_scenes::gpu();
-        if !MatmulVariant::Subgroups.runs_on(gpu) {
-            eprintln!("no 8-lane subgroups on {}: nothing to test", gpu.report.name);
+        let Some(gpu) = test_scenes::gpu_running(MatmulVariant::Subgroups) else {
             return;
-        }
+        };
         let kernel = Matmul::with_variant(gpu, MatmulVariant::Subgroups).unwrap();
         let case = Case::new(5, 4, gpu.report.max_texture_side + 1);
         let MatmulShape { inner, cols, .. } = case.shape;
