@@ -1,6 +1,6 @@
 // convolution_gemm_subgroups.wgsl — convolution.wgsl's conv2d (k x k, stride, zero
 // padding, the same fusions) as an implicit GEMM on
-// matmul_subgroups.wgsl's 64 x 64 subgroup blocks, for CPU rasterisers whose subgroups
+// matmul_subgroups.wgsl's 16 x 64 subgroup blocks, for CPU rasterisers whose subgroups
 // are SUBGROUP_LANES = 8 lanes (lavapipe at 256 bits), where Cin is a multiple of 4:
 //
 //   Y[p, co] = Σ_{ky, kx, ci} X[p; ky, kx, ci] · W[co, ci, ky, kx],   p = (b, oy, ox),
@@ -13,8 +13,8 @@
 // field in the chunk's input texels, zero outside it) and where an output goes.
 //
 // Why: conv2d_subgroups shares weights across lanes and loads 8 input values per
-// channel and tap for 512 multiply-adds a lane; here a lane loads 8 quads of 4 channels
-// (8 pixels) and 8 weight texels per K-quad for 2048, and W comes as texels (one vector
+// channel and tap for 512 multiply-adds a lane; here a lane loads 2 quads of 4 channels
+// (2 pixels) and 8 weight texels per K-quad for 512, and W comes as texels (one vector
 // fetch for all lanes). On lavapipe this ran the head's 3x3 convolutions at the
 // matmul's rate instead of ~60% of it (cargo xtask bench-spatial). The input comes as
 // texels too, for matmul_subgroups' reason: lavapipe fetches a texel for all lanes at
@@ -26,9 +26,9 @@
 // chunk's image b, input ReLU applied, at (t mod 2^texel_shift, t >> texel_shift): a
 // texture of power-of-two width filled row after row, whatever the image's sides.
 //
-// Weights: rgba32float texels, Cout rows of k²·Cin/4, texel (tap·Cin/4 + c, co) =
-// W[co, 4c … 4c + 3, ky, kx] with tap = ky·k + kx (Convolution::conv2d_weights packs
-// them on the host).
+// Weights: rgba32float texels, Cout rows of k²·Cin/4 and matmul_subgroups' padding,
+// texel (tap·Cin/4 + c, co) = W[co, 4c … 4c + 3, ky, kx] with tap = ky·k + kx
+// (Convolution::conv2d_weights packs them on the host).
 // Bindings: those of convolution.wgsl that the kernels read, and matmul_subgroups'
 // texels:
 //   conv2d_input_texels: 0 params, 1 input [B, Cin, H, W], 8 x_texels_out (the input
@@ -40,7 +40,7 @@
 // Dispatch: conv2d_input_texels one thread per texel of the chunk,
 // ceil(chunk·Cin/4·H·W / 64) workgroups of 64; conv2d_gemm_subgroups as
 // matmul_subgroups over M = chunk·Ho·Wo rows and N = Cout columns: one subgroup per
-// 64x64 block, ceil(ceil(M/64)·ceil(Cout/64)·8 / 64) workgroups of 64. Both folded past
+// 16x64 block, ceil(ceil(M/16)·ceil(Cout/64)·8 / 64) workgroups of 64. Both folded past
 // 65535.
 
 fn texel_at(t: u32) -> vec2<u32> {
@@ -63,39 +63,40 @@ fn conv2d_input_texels(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_inv
     textureStore(x_texels_out, texel_at(t), select(v, max(v, vec4(0.0)), has(RELU_INPUT)));
 }
 
-// Four output pixels' receptive fields: the first input texel of their image and the
-// input row and column of their top-left tap (negative in the padding).
+// Two output pixels' receptive fields (a lane's rows of the block): the first input
+// texel of their image and the input row and column of their top-left tap (negative in
+// the padding).
 struct Fields {
-    image: vec4<u32>,
-    y: vec4<i32>,
-    x: vec4<i32>,
+    image: vec2<u32>,
+    y: vec2<i32>,
+    x: vec2<i32>,
 }
 
-fn fields(pixels: vec4<u32>) -> Fields {
-    let plane = vec4(params.out_height * params.out_width);
+fn fields(pixels: vec2<u32>) -> Fields {
+    let plane = vec2(params.out_height * params.out_width);
     let within = pixels % plane;
-    let oy = within / vec4(params.out_width);
-    let ox = within % vec4(params.out_width);
-    let pad = vec4(i32(params.padding));
+    let oy = within / vec2(params.out_width);
+    let ox = within % vec2(params.out_width);
+    let pad = vec2(i32(params.padding));
     return Fields((pixels / plane) * (params.in_channels / 4u) * params.in_height * params.in_width,
-                  vec4<i32>(oy * params.stride) - pad, vec4<i32>(ox * params.stride) - pad);
+                  vec2<i32>(oy * params.stride) - pad, vec2<i32>(ox * params.stride) - pad);
 }
 
-// The four pixels' input at tap (ky, kx): the texel of channels 0 … 3 and whether it lies
+// The two pixels' input at tap (ky, kx): the texel of channels 0 … 3 and whether it lies
 // inside the image (the texel of a tap in the padding is its image's first, fetched and
 // then zeroed).
 struct Taps {
-    texel: vec4<u32>,
-    inside: vec4<bool>,
+    texel: vec2<u32>,
+    inside: vec2<bool>,
 }
 
 fn taps(f: Fields, ky: u32, kx: u32) -> Taps {
-    let iy = f.y + vec4(i32(ky));
-    let ix = f.x + vec4(i32(kx));
-    let inside = (iy >= vec4(0)) & (iy < vec4(i32(params.in_height))) & (ix >= vec4(0))
-        & (ix < vec4(i32(params.in_width)));
-    let within = select(vec4(0), iy * i32(params.in_width) + ix, inside);
-    return Taps(f.image + vec4<u32>(within), inside);
+    let iy = f.y + vec2(i32(ky));
+    let ix = f.x + vec2(i32(kx));
+    let inside = (iy >= vec2(0)) & (iy < vec2(i32(params.in_height))) & (ix >= vec2(0))
+        & (ix < vec2(i32(params.in_width)));
+    let within = select(vec2(0), iy * i32(params.in_width) + ix, inside);
+    return Taps(f.image + vec2<u32>(within), inside);
 }
 
 // Channels 4c … 4c + 3 of one pixel's tap: a row of X at one K-quad.
@@ -104,10 +105,10 @@ fn image_quad(texel: u32, inside: bool, c: u32) -> vec4<f32> {
     return select(vec4(0.0), v, inside);
 }
 
-// Rows 16g … 16g + 15 of the block at channel quad c: lane l reads row 16g + l (`low`)
-// and 16g + 8 + l (`high`), as matmul_subgroups' x loads.
-fn shared_taps(t: Taps, low: u32, high: u32, c: u32) -> Quads16 {
-    return shared_rows(image_quad(t.texel[low], t.inside[low], c), image_quad(t.texel[high], t.inside[high], c));
+// The block's 16 rows at channel quad c: lane l reads row l and row 8 + l, as
+// matmul_subgroups' x loads.
+fn shared_taps(t: Taps, c: u32) -> Quads16 {
+    return shared_rows(image_quad(t.texel.x, t.inside.x, c), image_quad(t.texel.y, t.inside.y, c));
 }
 
 @compute @workgroup_size(WORKGROUP)
@@ -125,22 +126,15 @@ fn conv2d_gemm_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_i
     let k4 = params.in_channels / 4u;
     let w0 = quad_rows(col, n);
     let w1 = quad_rows(col + 4u, n);
-    let steps = vec4(0u, 8u, 16u, 24u);
-    let last = vec4(m - 1u);
-    let lo = fields(min(vec4(row + lane) + steps, last));
-    let hi = fields(min(vec4(row + lane + 32u) + steps, last));
-    var a0: Rows16; var a1: Rows16; var a2: Rows16; var a3: Rows16;
+    let pixels = fields(min(vec2(row + lane, row + lane + 8u), vec2(m - 1u)));
+    var acc: Rows16;
     for (var ky = 0u; ky < params.kernel; ky++) {
         for (var kx = 0u; kx < params.kernel; kx++) {
-            let tl = taps(lo, ky, kx);
-            let th = taps(hi, ky, kx);
+            let t = taps(pixels, ky, kx);
             let k = (ky * params.kernel + kx) * k4;
             for (var c = 0u; c < k4; c++) {
                 let wk = Pair(w_texel_quad(w0, k + c), w_texel_quad(w1, k + c));
-                a0 = rows16_step(a0, shared_taps(tl, 0u, 1u, c), wk);
-                a1 = rows16_step(a1, shared_taps(tl, 2u, 3u, c), wk);
-                a2 = rows16_step(a2, shared_taps(th, 0u, 1u, c), wk);
-                a3 = rows16_step(a3, shared_taps(th, 2u, 3u, c), wk);
+                acc = rows16_step(acc, shared_taps(t, c), wk);
             }
         }
     }
@@ -150,8 +144,8 @@ fn conv2d_gemm_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_i
     // M and channels past Cout are dropped; the chunk's image b is first_image + b of the
     // output.
     let plane = params.out_height * params.out_width;
-    var quads = block_quads(a0, a1, a2, a3);
-    for (var i = 0u; i < 32u; i++) {
+    var quads = block_quads(acc);
+    for (var i = 0u; i < 8u; i++) {
         for (var q = 0u; q < 4u; q++) {
             let pixel = row + 4u * (i / 2u) + q;
             let b = pixel / plane;

@@ -8,9 +8,9 @@
 // Why subgroups: on lavapipe a subgroup is the SIMD lanes of one CPU thread, and every
 // load from a storage buffer is a scalar loop over those lanes. In matmul_registers the
 // lanes that share rows of X each load them again. Here the 8 lanes of a subgroup share
-// one 64-row block of X: each lane loads 8 of its rows, and subgroupBroadcast (a
+// one 16-row block of X: each lane loads 2 of its rows, and subgroupBroadcast (a
 // register shuffle, not a load) hands every row to every lane; each lane loads its own
-// 8 rows of W. Per K-quad a subgroup loads 64 + 64 vec4 for 8·64·8·4 multiply-adds, where
+// 8 rows of W. Per K-quad a subgroup loads 16 + 64 vec4 for 8·16·8·4 multiply-adds, where
 // matmul_registers loads 8·48 vec4 for 8·32·16·4. X and W both come as texels: lavapipe
 // fetches a texel for all lanes at once, where a storage load is a loop over the lanes
 // that inserts each lane's value through the stack. The weights are uploaded as texels
@@ -19,24 +19,32 @@
 // Zen 3 host: the product ~40% faster; on an earlier AVX-512 host 5–6%, ARCHITECTURE.md).
 // A 16-lane version (lavapipe at 512 bits) measured 8–16% slower (ARCHITECTURE.md).
 //
+// Why 16 rows: a smaller block fetches W more often per multiply-add (4x the 64-row
+// block's), a larger one holds more accumulators a lane (128 here). Measured in one
+// process at ViT-B shapes on a Zen 3 host (ARCHITECTURE.md), blocks of 8, 16, 32 and 64
+// rows ran at ~39, ~49, ~42 and ~36 GFLOP/s. That needs the padding after each texture
+// row that the host gives both textures (`TEXEL_ROW_PAD` in matmul.rs): without it the
+// 16-row block lost its gain at K = 3072.
+//
 // Two choices shape the K loop for llvmpipe (Mesa 22.3, LLVM 15, AVX2; read from its
 // JIT code, timed on a Zen 3 host, ARCHITECTURE.md):
 // - X and W are bound as read-only storage textures, not sampled ones. A sampled
 //   textureLoad is a call of 152 instructions that looks up the mip level's offsets per
 //   lane, even at level 0; a storage texture read is ~45 instructions inlined (bounds,
 //   the 8 lanes' loads, a transpose).
-// - With 16 ymm registers the 64 x 8 tile lives on the stack, so what counts is how
+// - With 16 ymm registers the 16 x 8 tile lives on the stack, so what counts is how
 //   often each accumulator goes through memory. mac written as one expression per
 //   column (matmul.wgsl) stores least; as a loop over a `var`, or a row at a time
 //   through transposes, LLVM spilled the new values and blended them into the old ones
 //   later: 1.3–1.6x the stores in a probe of this loop's shape, and a slower product.
 //
 // Bindings: those of matmul.wgsl but 1 and 2, and both textures read-only storage: X
-// is 7, x_texels [M rows of K/4 rgba32float texels], texel (k, r) = the product's row r
-// of X at 4k … 4k + 3 (as matmul_x_texels writes it; the product's x_row is 0); W is 6,
-// weight_texels [N rows of K/4 texels], texel (k, n) = W[n, 4k … 4k + 3]. Dispatch: one
-// subgroup per 64x64 block of Y (lane l takes columns 8l … 8l + 7 of the block), blocks
-// folded 1D over whole workgroups: ceil(ceil(M/64)·ceil(N/64)·8 / 64) workgroups of 64.
+// is 7, x_texels [M rows of at least K/4 rgba32float texels], texel (k, r) = the
+// product's row r of X at 4k … 4k + 3 (as matmul_x_texels writes it; the product's x_row
+// is 0); W is 6, weight_texels [N rows of at least K/4 texels], texel (k, n) =
+// W[n, 4k … 4k + 3]; texels past K/4 in a row are padding, never read. Dispatch: one
+// subgroup per 16x64 block of Y (lane l takes columns 8l … 8l + 7 of the block), blocks
+// folded 1D over whole workgroups: ceil(ceil(M/16)·ceil(N/64)·8 / 64) workgroups of 64.
 // The host picks this variant only where the device has subgroups of exactly 8 lanes,
 // consecutive in the workgroup.
 //
@@ -45,7 +53,7 @@
 // (each walks the row's K/4 vec4), ceil(M / 64) workgroups of 64, folded.
 
 const SUBGROUP_LANES: u32 = 8u;
-const SUBGROUP_ROWS: u32 = 64u;
+const SUBGROUP_ROWS: u32 = 16u;
 const LANE_COLS: u32 = 8u;
 
 @group(0) @binding(6) var weight_texels: texture_storage_2d<rgba32float, read>;
@@ -125,17 +133,13 @@ fn rows16_step(acc: Rows16, x: Quads16, w: Pair) -> Rows16 {
                   pair_step(acc.p3, x.x3, w));
 }
 
-// A lane's 64 x 8 block of Y as 32 quads, for a store that loops over them: an epilogue
-// (GELU's erf above all) stored in a loop is compiled 16 times rather than once per
-// output; the fully unrolled store made the whole matmul ~10% slower on lavapipe. Quad i
-// holds rows 4·(i / 2) … and columns 4·(i % 2) … of the block, entry [j][q] = (row q,
-// column j).
-fn block_quads(a0: Rows16, a1: Rows16, a2: Rows16, a3: Rows16) -> array<mat4x4<f32>, 32> {
-    return array<mat4x4<f32>, 32>(
-        a0.p0.q0, a0.p0.q1, a0.p1.q0, a0.p1.q1, a0.p2.q0, a0.p2.q1, a0.p3.q0, a0.p3.q1,
-        a1.p0.q0, a1.p0.q1, a1.p1.q0, a1.p1.q1, a1.p2.q0, a1.p2.q1, a1.p3.q0, a1.p3.q1,
-        a2.p0.q0, a2.p0.q1, a2.p1.q0, a2.p1.q1, a2.p2.q0, a2.p2.q1, a2.p3.q0, a2.p3.q1,
-        a3.p0.q0, a3.p0.q1, a3.p1.q0, a3.p1.q1, a3.p2.q0, a3.p2.q1, a3.p3.q0, a3.p3.q1);
+// A lane's 16 x 8 block of Y as 8 quads, for a store that loops over them: an epilogue
+// (GELU's erf above all) stored in a loop is compiled once rather than once per
+// output; the fully unrolled store made the whole matmul ~10% slower on lavapipe (with
+// the 64-row block). Quad i holds rows 4·(i / 2) … and columns 4·(i % 2) … of the
+// block, entry [j][q] = (row q, column j).
+fn block_quads(a: Rows16) -> array<mat4x4<f32>, 8> {
+    return array<mat4x4<f32>, 8>(a.p0.q0, a.p0.q1, a.p1.q0, a.p1.q1, a.p2.q0, a.p2.q1, a.p3.q0, a.p3.q1);
 }
 
 @compute @workgroup_size(WORKGROUP)
@@ -154,23 +158,18 @@ fn matmul_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
     let k4 = matmul_params.inner / 4u;
     let w0 = quad_rows(col, n);
     let w1 = quad_rows(col + 4u, n);
-    // This lane's rows of the block: row + lane + 8t for t = 0 … 7 (clamped like x_quad's).
-    let steps = vec4(0u, 8u, 16u, 24u);
-    let last = vec4(m - 1u);
-    let lo = min(vec4(row + lane) + steps, last);
-    let hi = min(vec4(row + lane + 32u) + steps, last);
-    var a0: Rows16; var a1: Rows16; var a2: Rows16; var a3: Rows16;
+    // This lane's rows of the block: row + lane and row + lane + 8 (clamped like x_quad's).
+    let low = min(row + lane, m - 1u);
+    let high = min(row + lane + 8u, m - 1u);
+    var acc: Rows16;
     for (var k = 0u; k < k4; k++) {
         let wk = Pair(w_texel_quad(w0, k), w_texel_quad(w1, k));
-        a0 = rows16_step(a0, shared_rows(x_texel(lo.x, k), x_texel(lo.y, k)), wk);
-        a1 = rows16_step(a1, shared_rows(x_texel(lo.z, k), x_texel(lo.w, k)), wk);
-        a2 = rows16_step(a2, shared_rows(x_texel(hi.x, k), x_texel(hi.y, k)), wk);
-        a3 = rows16_step(a3, shared_rows(x_texel(hi.z, k), x_texel(hi.w, k)), wk);
+        acc = rows16_step(acc, shared_rows(x_texel(low, k), x_texel(high, k)), wk);
     }
-    var quads = block_quads(a0, a1, a2, a3);
+    var quads = block_quads(acc);
     let left = column_terms(col);
     let right = column_terms(col + 4u);
-    for (var i = 0u; i < 32u; i++) {
+    for (var i = 0u; i < 8u; i++) {
         let odd = i % 2u == 1u;
         let terms = ColumnTerms(select(left.bias, right.bias, odd), select(left.gamma, right.gamma, odd));
         store_quad(row + 4u * (i / 2u), col + 4u * (i % 2u), quads[i], terms);

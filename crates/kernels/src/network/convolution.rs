@@ -6,6 +6,7 @@
 //! [`Convolution::pack_conv_transpose2d`] from PyTorch layouts) into the GEMM layout
 //! the variant reads. The variant follows the adapter ([`ConvVariant::for_gpu`]).
 
+use super::matmul::{upload_padded_texels, TEXEL_ROW_PAD};
 use crate::{KernelVariants, Shader};
 use bytemuck::{Pod, Zeroable};
 use s2smvs_runtime::{Gpu, GpuError, Tensor, Texels};
@@ -17,9 +18,10 @@ const BLOCK_VECS: u64 = 4;
 const SUBGROUP_VECS: u64 = 16;
 const BLOCK_PIXELS: u64 = 8;
 const TILE: u64 = 64;
-/// conv2d_gemm_subgroups' block: matmul_subgroups' 64 pixels x 64 channels per subgroup
+/// conv2d_gemm_subgroups' block: matmul_subgroups' 16 pixels x 64 channels per subgroup
 /// of SUBGROUP_LANES.
-const GEMM_BLOCK: u64 = 64;
+const GEMM_BLOCK_PIXELS: u64 = 16;
+const GEMM_BLOCK_CHANNELS: u64 = 64;
 const SUBGROUP_LANES: u64 = 8;
 /// The implicit GEMM on matmul_subgroups' blocks (Subgroups variant, Cin a multiple of 4).
 const GEMM_FILE: &str = "convolution_gemm_subgroups.wgsl";
@@ -181,7 +183,8 @@ pub enum ConvWeights {
     /// convolution.wgsl's layout: `slices` matrices of `kernel²·Cin` rows of
     /// `ceil(Cout/4)` vec4.
     Packed(Tensor),
-    /// convolution_gemm_subgroups.wgsl's: Cout rows of `kernel²·Cin/4` texels.
+    /// convolution_gemm_subgroups.wgsl's: Cout rows of `kernel²·Cin/4` texels and
+    /// [`TEXEL_ROW_PAD`] of padding.
     Texels(Texels),
 }
 
@@ -291,7 +294,8 @@ impl Convolution {
         let (cout, cin) = (out_channels as usize, in_channels as usize);
         assert_eq!(data.len(), cout * cin * taps, "{name}: weight [{cout}, {cin}, {kernel}, {kernel}]");
         let texel_row = kernel * kernel * in_channels / 4;
-        if self.gemm.is_some() && in_channels.is_multiple_of(4) && gpu.texels_fit(texel_row, out_channels) {
+        let fits = gpu.texels_fit(texel_row + TEXEL_ROW_PAD, out_channels);
+        if self.gemm.is_some() && in_channels.is_multiple_of(4) && fits {
             // [Cout, Cin, k, k] → [Cout, k, k, Cin]: K ordered (tap, channel).
             let mut gemm = Vec::with_capacity(data.len());
             for co in 0..cout {
@@ -300,7 +304,13 @@ impl Convolution {
                 }
             }
             return Ok(PackedWeights {
-                weights: ConvWeights::Texels(gpu.upload_texels(name, &gemm, texel_row, out_channels)?),
+                weights: ConvWeights::Texels(upload_padded_texels(
+                    gpu,
+                    name,
+                    &gemm,
+                    texel_row,
+                    out_channels,
+                )?),
                 out_channels,
                 in_channels,
                 kernel,
@@ -537,7 +547,8 @@ impl Convolution {
             let copy = [(0, params.as_entire_binding()), (1, input.binding()), (8, texels.binding())];
             gemm.dispatch(gpu, pass, INPUT_TEXELS_ENTRY, &copy, chunk.batch as u64 * image_texels);
             let outputs = chunk.batch as u64 * p.out_height as u64 * p.out_width as u64;
-            let blocks = outputs.div_ceil(GEMM_BLOCK) * (p.out_channels as u64).div_ceil(GEMM_BLOCK);
+            let blocks =
+                outputs.div_ceil(GEMM_BLOCK_PIXELS) * (p.out_channels as u64).div_ceil(GEMM_BLOCK_CHANNELS);
             let bindings = [
                 (0, params.as_entire_binding()),
                 (7, texels.binding()),
@@ -626,7 +637,7 @@ mod tests {
     };
 
     /// The shapes the network uses, shrunk to sizes that cross every block boundary:
-    /// pixel counts past one 512-pixel register tile and several 64-pixel GEMM tiles,
+    /// pixel counts past one 512-pixel register tile and several 16-pixel GEMM blocks,
     /// channel counts that are not multiples of 4, 16 or 64, reductions that are not
     /// multiples of the 16-row K step, odd sides, and B = 3.
     fn cases() -> Vec<Case> {
@@ -898,16 +909,16 @@ mod tests {
 
     /// The implicit GEMM copies its input into texels as many images at a time as the
     /// texture holds, into one texture that later convolutions reuse or replace. With a
-    /// texture side of 20 (rows of 16 texels, the widest power of two; 320 texels; at
-    /// most 20 output channels, the weights' texture height), in one pass: a 3x3 / 2
-    /// over 3 images of 2 channel quads x 11 x 9 (198 texels each)
-    /// runs as three chunks of one image (13 rows), each chunk's output and residual
-    /// offset right; a 1x1 over 7 images of 7 x 9 (63 texels) runs as chunks of 5 and 2
-    /// and replaces the texture with one of 20 rows. An image larger than the texture
-    /// (330 texels) is refused with the input's name.
+    /// texture side of 24 (rows of 16 texels, the widest power of two; 384 texels; at
+    /// most 24 output channels, the weights' texture height, and weight rows of 18
+    /// texels and the padding), in one pass: a 3x3 / 2 over 3 images of 2 channel quads
+    /// x 11 x 9 (198 texels each) runs as three chunks of one image (13 rows), each
+    /// chunk's output and residual offset right; a 1x1 over 7 images of 7 x 9 (63
+    /// texels) runs as chunks of 6 and 1 and replaces the texture with one of 24 rows.
+    /// An image larger than the texture (396 texels) is refused with the input's name.
     #[test]
     fn gemm_copies_its_input_into_texels_a_chunk_of_images_at_a_time() {
-        let Some(gpu) = test_scenes::gpu_with_texture_side(ConvVariant::Subgroups, 20) else {
+        let Some(gpu) = test_scenes::gpu_with_texture_side(ConvVariant::Subgroups, 24) else {
             return;
         };
         let gpu = &gpu;
@@ -957,10 +968,10 @@ mod tests {
             assert_close(&format!("chunked case {i}"), &got, &data.want.data, CONV_TOLERANCE, CONV_TOLERANCE);
         }
         let kept = kernel.input_texels.lock().unwrap();
-        assert_eq!(kept.as_ref().map(|t| (t.width, t.height)), Some((16, 20)));
+        assert_eq!(kept.as_ref().map(|t| (t.width, t.height)), Some((16, 24)));
         drop(kept);
 
-        let large = Case { batch: 1, cin: 12, cout: 4, height: 11, width: 10, ..PLAIN };
+        let large = Case { batch: 1, cin: 12, cout: 4, height: 11, width: 12, ..PLAIN };
         let data = large.data(gpu, 990);
         let output = gpu.zeros("y", data.want.numel() as u64 * 4).unwrap();
         run(gpu, |pass| {
@@ -977,7 +988,7 @@ mod tests {
                 &output,
             );
             let e = e.unwrap_err().to_string();
-            assert!(e.contains("`x (one image as texels)`") && e.contains("5280 bytes"), "{e}");
+            assert!(e.contains("`x (one image as texels)`") && e.contains("6336 bytes"), "{e}");
         });
     }
 

@@ -8,8 +8,8 @@
 //!
 //! Three variants compute the same product, picked per adapter by [`MatmulVariant::for_gpu`]:
 //! on CPU rasterisers (lavapipe) [`MatmulVariant::Subgroups`] where the device has
-//! subgroups of 8 lanes (64x64 blocks per subgroup, rows of X shared by broadcast, W
-//! fetched as texels), else [`MatmulVariant::Registers`] (32x16 outputs per invocation);
+//! subgroups of 8 lanes (16x64 blocks per subgroup, rows of X shared by broadcast, X
+//! and W fetched as texels), else [`MatmulVariant::Registers`] (32x16 outputs per invocation);
 //! on GPUs [`MatmulVariant::Tiled`] (64x64 workgroup tiles staged through workgroup
 //! memory). Weights are uploaded in the form the variant reads ([`Matmul::upload_weight`]).
 //!
@@ -26,7 +26,16 @@ const BLOCK_ROWS: u64 = 32;
 const BLOCK_COLS: u64 = 16;
 const TILE: u64 = 64;
 const SUBGROUP_LANES: u64 = 8;
-const SUBGROUP_BLOCK: u64 = 64;
+const SUBGROUP_BLOCK_ROWS: u64 = 16;
+const SUBGROUP_BLOCK_COLS: u64 = 64;
+/// Texels after each row of K/4 in Subgroups' textures of X and W, never read. A lane
+/// fetches 8 rows of W (and 2 of X) at each K-quad and each 64-byte line again at the
+/// next three; rows of 3 or 12 KB (K = 768 or 3072) put those 8 lines in 4 sets of the
+/// L1 data cache, or 1, of its 64, and they evict each other before they are reused.
+/// 64 bytes more a row puts consecutive rows in consecutive sets. Measured in one
+/// process on a Zen 3 host (ARCHITECTURE.md): the K = 3072 product 30 → 50 GFLOP/s,
+/// the K = 768 ones 6–23% faster.
+pub(crate) const TEXEL_ROW_PAD: u32 = 4;
 /// The Subgroups family's copy of X into texels.
 const X_TEXELS: &str = "matmul_x_texels";
 
@@ -150,8 +159,8 @@ pub enum MatmulVariant {
     Registers,
     /// 64x64 tiles per 16x16-thread workgroup, `K` staged through workgroup memory.
     Tiled,
-    /// One 64x64 block per subgroup of 8 lanes (CPU rasterisers with subgroups): each
-    /// lane loads 8 of the block's rows of `X` and broadcasts them to the others, so
+    /// One 16x64 block per subgroup of 8 lanes (CPU rasterisers with subgroups): each
+    /// lane loads 2 of the block's rows of `X` and broadcasts them to the others, so
     /// each row is loaded once per subgroup rather than once per lane.
     Subgroups,
 }
@@ -322,8 +331,8 @@ impl Matmul {
     ) -> Result<MatmulWeight, GpuError> {
         assert_eq!(data.len() as u64, rows as u64 * inner as u64, "{name}: weight [{rows}, {inner}]");
         let subgroups = self.variant == MatmulVariant::Subgroups;
-        if subgroups && inner.is_multiple_of(4) && gpu.texels_fit(inner / 4, rows) {
-            return Ok(MatmulWeight::Texels(gpu.upload_texels(name, data, inner / 4, rows)?));
+        if subgroups && inner.is_multiple_of(4) && gpu.texels_fit(inner / 4 + TEXEL_ROW_PAD, rows) {
+            return Ok(MatmulWeight::Texels(upload_padded_texels(gpu, name, data, inner / 4, rows)?));
         }
         if subgroups && self.fallback.get().is_none() {
             // Set at most once: `&self` may be shared, and a racing compile is only waste.
@@ -414,7 +423,7 @@ impl Matmul {
             let mut textures = self.x_texels.lock().unwrap_or_else(|e| e.into_inner());
             for first in (0..rows).step_by(side as usize) {
                 let chunk = side.min(rows - first);
-                let texels = x_texels(gpu, &mut textures, inner / 4, chunk)?;
+                let texels = x_texels(gpu, &mut textures, inner / 4 + TEXEL_ROW_PAD, chunk)?;
                 let copy = MatmulParams {
                     rows: chunk,
                     inner,
@@ -448,8 +457,8 @@ impl Matmul {
                         (4, plan.gamma.clone()),
                         (5, plan.product.y.binding()),
                     ];
-                    let blocks =
-                        (chunk as u64).div_ceil(SUBGROUP_BLOCK) * (cols as u64).div_ceil(SUBGROUP_BLOCK);
+                    let blocks = (chunk as u64).div_ceil(SUBGROUP_BLOCK_ROWS)
+                        * (cols as u64).div_ceil(SUBGROUP_BLOCK_COLS);
                     self.shader.dispatch(gpu, pass, plan.entry, &bindings, blocks * SUBGROUP_LANES);
                 }
             }
@@ -483,15 +492,13 @@ impl Matmul {
         // fallback on storage ones.
         let kernel = match (self.variant, weight) {
             (MatmulVariant::Subgroups, MatmulWeight::Texels(t)) => {
-                if (t.width, t.height) != (inner / 4, cols) {
+                let width = inner / 4 + TEXEL_ROW_PAD;
+                if (t.width, t.height) != (width, cols) {
                     return Err(ShapeError {
                         kernel: "matmul",
                         message: format!(
-                            "`{}` holds {}x{} texels, the shape needs {}x{cols}",
-                            t.name,
-                            t.width,
-                            t.height,
-                            inner / 4
+                            "`{}` holds {}x{} texels, the shape needs {width}x{cols} (K/4 and {TEXEL_ROW_PAD} of padding)",
+                            t.name, t.width, t.height
                         ),
                     });
                 }
@@ -629,6 +636,25 @@ struct Plan<'p> {
     entry: &'static str,
     bias: wgpu::BindingResource<'p>,
     gamma: wgpu::BindingResource<'p>,
+}
+
+/// `rows` rows of `width` texels (row-major `data`, 4 f32 a texel) as a texture whose
+/// rows are [`TEXEL_ROW_PAD`] texels wider, zeros there: how the subgroup kernels read
+/// their weights.
+pub(crate) fn upload_padded_texels(
+    gpu: &Gpu,
+    name: &str,
+    data: &[f32],
+    width: u32,
+    rows: u32,
+) -> Result<Texels, GpuError> {
+    let padded_width = width + TEXEL_ROW_PAD;
+    let mut padded = Vec::with_capacity(4 * padded_width as usize * rows as usize);
+    for row in data.chunks_exact(4 * width as usize) {
+        padded.extend_from_slice(row);
+        padded.extend_from_slice(&[0.0; 4 * TEXEL_ROW_PAD as usize]);
+    }
+    gpu.upload_texels(name, &padded, padded_width, rows)
 }
 
 /// The texture of `textures` of `width` texels, made (or replaced by one of `rows` rows)
@@ -783,10 +809,10 @@ pub(crate) mod tests {
     }
 
     /// Sizes that cross every block, tile and workgroup edge of every variant (M = 77 is
-    /// not a multiple of the 32 block rows or the 64 tile and subgroup-block rows, N = 130
-    /// not of 16 or 64, so some subgroup lanes hold only columns past the end, K = 68 not
-    /// of the 16-deep K stage), a single output, and more blocks than one workgroup covers
-    /// (290x65: 100 register blocks, 10 subgroup blocks of 8 lanes).
+    /// not a multiple of the 32 block rows, the 64 tile rows or the 16 subgroup-block
+    /// rows, N = 130 not of 16 or 64, so some subgroup lanes hold only columns past the
+    /// end, K = 68 not of the 16-deep K stage), a single output, and more blocks than one
+    /// workgroup covers (290x65: 100 register blocks, 38 subgroup blocks of 8 lanes).
     #[test]
     fn every_epilogue_matches_the_reference_on_awkward_sizes() {
         for kernel in kernels() {
@@ -891,7 +917,10 @@ pub(crate) mod tests {
             assert_close(&what, &gpu.read::<f32>(y).unwrap(), &case.product(), tol, tol);
         }
         let textures = kernel.x_texels.lock().unwrap();
-        assert_eq!(textures.iter().map(|t| (t.width, t.height)).collect::<Vec<_>>(), [(9, 64)]);
+        assert_eq!(
+            textures.iter().map(|t| (t.width, t.height)).collect::<Vec<_>>(),
+            [(9 + TEXEL_ROW_PAD, 64)]
+        );
     }
 
     /// Three products of the same 150 rows of x (from row 37) with their own widths,
@@ -950,7 +979,10 @@ pub(crate) mod tests {
         let counted = gpu.start_kernel_profile().is_ok();
         check(&gpu, &kernel);
         let textures = kernel.x_texels.lock().unwrap();
-        assert_eq!(textures.iter().map(|t| (t.width, t.height)).collect::<Vec<_>>(), [(9, 64)]);
+        assert_eq!(
+            textures.iter().map(|t| (t.width, t.height)).collect::<Vec<_>>(),
+            [(9 + TEXEL_ROW_PAD, 64)]
+        );
         if !counted {
             eprintln!("no timestamps inside passes on {}: dispatches not counted", gpu.report.name);
             return;
@@ -997,7 +1029,7 @@ pub(crate) mod tests {
             run(gpu, |pass| {
                 let wider = MatmulShape { rows: 6, inner: 12, cols: 6 };
                 let e = kernel.encode(gpu, pass, wider, &x, &w, None, Epilogue::Store, &y).unwrap_err();
-                assert!(e.message.contains("2x6 texels") && e.message.contains("3x6"), "{e}");
+                assert!(e.message.contains("holds 6x6 texels") && e.message.contains("needs 7x6"), "{e}");
                 let shape = MatmulShape { rows: 6, inner: 8, cols: 6 };
                 let e = kernel.encode(gpu, pass, shape, &x, &stray, None, Epilogue::Store, &y).unwrap_err();
                 assert!(e.message.contains("`stray weight`") && e.message.contains("upload_weight"), "{e}");
