@@ -152,30 +152,51 @@ impl Shader {
                 ),
             });
         }
-        gpu.checked(file, || {
-            let module = gpu.device.create_shader_module(wgpu::ShaderModuleDescriptor {
+        let module = gpu.checked(file, || {
+            gpu.device.create_shader_module(wgpu::ShaderModuleDescriptor {
                 label: Some(file),
                 source: wgpu::ShaderSource::Wgsl(Self::source(file).into()),
-            });
-            let pipelines = variants
-                .iter()
-                .map(|v| {
-                    let pipeline = gpu.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                        label: Some(v.label),
-                        layout: None,
-                        module: &module,
-                        entry_point: Some(v.entry),
-                        compilation_options: wgpu::PipelineCompilationOptions {
-                            constants: &v.constants,
-                            ..Default::default()
-                        },
-                        cache: None,
-                    });
-                    (v.label, pipeline)
+            })
+        })?;
+        let create = |v: &Variant| {
+            // Error scopes are per thread, so each pipeline is checked where it is made.
+            gpu.checked(v.label, || {
+                gpu.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                    label: Some(v.label),
+                    layout: None,
+                    module: &module,
+                    entry_point: Some(v.entry),
+                    compilation_options: wgpu::PipelineCompilationOptions {
+                        constants: &v.constants,
+                        ..Default::default()
+                    },
+                    cache: None,
                 })
-                .collect();
-            Shader { file, pipelines }
-        })
+            })
+            .map(|pipeline| (v.label, pipeline))
+        };
+        // Pipelines are created on as many threads as there are cores: lavapipe creates
+        // each on the calling thread, and the unrolled subgroup kernels take it tens of
+        // seconds (the attention's pipelines: 60–80 s one after another on a 2-core
+        // Zen 4, 40–46 s side by side; ARCHITECTURE.md). Variant i goes to worker
+        // i % workers; each worker's errors carry its variants' labels.
+        let workers =
+            std::thread::available_parallelism().map_or(1, |n| n.get()).clamp(1, variants.len().max(1));
+        let create = &create;
+        let share = move |worker: usize| {
+            (worker..variants.len()).step_by(workers).map(move |i| (i, create(&variants[i])))
+        };
+        let pipelines = std::thread::scope(|scope| {
+            let others: Vec<_> =
+                (1..workers).map(|w| scope.spawn(move || share(w).collect::<Vec<_>>())).collect();
+            let mut made: Vec<_> = share(0).collect();
+            for other in others {
+                made.extend(other.join().expect("a pipeline-creation thread panicked"));
+            }
+            made.sort_by_key(|(i, _)| *i);
+            made.into_iter().map(|(_, pipeline)| pipeline).collect::<Result<Vec<_>, GpuError>>()
+        })?;
+        Ok(Shader { file, pipelines })
     }
 
     fn pipeline(&self, entry: &str) -> &(&'static str, wgpu::ComputePipeline) {
@@ -260,6 +281,48 @@ mod tests {
                 validate(naga::valid::Capabilities::empty()).unwrap();
             }
         }
+    }
+
+    /// Pipelines are created on several threads (one per core); a variant that fails on
+    /// any of them is refused with the error of its own label, and the others of a good
+    /// family are each dispatched under theirs.
+    #[test]
+    fn variants_created_across_threads_keep_their_labels_and_errors() {
+        use crate::network::elementwise::Elementwise;
+        let gpu = crate::test_scenes::gpu();
+        let variant = |label, entry, constants| Variant { label, entry, constants };
+        let good = [
+            variant("first", "accumulate", vec![]),
+            variant("second", "gelu_in_place", vec![]),
+            variant("third", "accumulate", vec![]),
+        ];
+        let shader = Shader::with_variants(gpu, "elementwise.wgsl", &good).unwrap();
+        let labels: Vec<_> = shader.pipelines.iter().map(|(label, _)| *label).collect();
+        assert_eq!(labels, ["first", "second", "third"]);
+        for bad in 0..3 {
+            let mut variants = vec![
+                variant("first", "accumulate", vec![]),
+                variant("second", "gelu_in_place", vec![]),
+                variant("third", "accumulate", vec![]),
+            ];
+            variants[bad].constants.push(("NO_SUCH_CONSTANT", 1.0));
+            match Shader::with_variants(gpu, "elementwise.wgsl", &variants) {
+                Err(GpuError::Validation { stage, .. }) => assert_eq!(stage, variants[bad].label),
+                Err(e) => panic!("variant {bad}: {e}"),
+                Ok(_) => panic!("variant {bad}: an unknown constant was accepted"),
+            }
+        }
+        // The device is still usable after the failures.
+        let kernel = Elementwise::new(gpu).unwrap();
+        let a = gpu.upload("a", &[0.0f32; 300]).unwrap();
+        let b = gpu.upload("b", &[2.0f32; 300]).unwrap();
+        s2smvs_runtime::Schedule::new(gpu, false)
+            .stage("after failures", |pass| {
+                kernel.accumulate(gpu, pass, 300, &a, &b).unwrap();
+                Ok(())
+            })
+            .unwrap();
+        assert_eq!(gpu.read::<f32>(&a).unwrap(), vec![2.0f32; 300]);
     }
 
     /// The kernel profile counts every dispatch under its file and pipeline, across

@@ -151,7 +151,10 @@ impl Attention {
                 .collect(),
             _ => vec![Variant { label: entry, entry, constants: vec![head] }],
         };
-        // lavapipe compiles a pipeline at its first dispatch: one never picked costs nothing.
+        // lavapipe runs its NIR passes over each pipeline here (30–40 s for each subgroup
+        // pipeline at ViT-B's head size on a Zen 4 host; Shader::with_variants runs them
+        // side by side) and compiles machine code at the first dispatch, so a pipeline
+        // never picked costs its share of this and no more.
         let shader = Shader::with_variants(gpu, variant.file(), &variants)?;
         Ok(Attention { shader, variant, head_dim, kv_texels: Mutex::new(None) })
     }
