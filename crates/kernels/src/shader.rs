@@ -283,28 +283,22 @@ mod tests {
         }
     }
 
-    /// Pipelines are created on several threads (one per core); a variant that fails on
-    /// any of them is refused with the error of its own label, and the others of a good
-    /// family are each dispatched under theirs.
+    /// Pipelines are created on several threads (one per core): they come back in the
+    /// variants' order, and a variant that fails on any thread is refused with the error
+    /// of its own label.
     #[test]
     fn variants_created_across_threads_keep_their_labels_and_errors() {
         use crate::network::elementwise::Elementwise;
         let gpu = crate::test_scenes::gpu();
-        let variant = |label, entry, constants| Variant { label, entry, constants };
-        let good = [
-            variant("first", "accumulate", vec![]),
-            variant("second", "gelu_in_place", vec![]),
-            variant("third", "accumulate", vec![]),
-        ];
-        let shader = Shader::with_variants(gpu, "elementwise.wgsl", &good).unwrap();
+        let three = || {
+            [("first", "accumulate"), ("second", "gelu_in_place"), ("third", "accumulate")]
+                .map(|(label, entry)| Variant { label, entry, constants: Vec::new() })
+        };
+        let shader = Shader::with_variants(gpu, "elementwise.wgsl", &three()).unwrap();
         let labels: Vec<_> = shader.pipelines.iter().map(|(label, _)| *label).collect();
         assert_eq!(labels, ["first", "second", "third"]);
         for bad in 0..3 {
-            let mut variants = vec![
-                variant("first", "accumulate", vec![]),
-                variant("second", "gelu_in_place", vec![]),
-                variant("third", "accumulate", vec![]),
-            ];
+            let mut variants = three();
             variants[bad].constants.push(("NO_SUCH_CONSTANT", 1.0));
             match Shader::with_variants(gpu, "elementwise.wgsl", &variants) {
                 Err(GpuError::Validation { stage, .. }) => assert_eq!(stage, variants[bad].label),
