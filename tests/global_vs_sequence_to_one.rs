@@ -15,7 +15,7 @@ use s2smvs_tests::scene_views;
 fn global_and_sequence_to_one_depths_agree_within_a_bin() {
     let gpu = Gpu::new().expect("GPU adapter");
     let classical = Classical::new(&gpu).unwrap();
-    let scene = render(&SceneSpec { views: 8, width: 168, height: 112, seed: 3 });
+    let scene = render(&SceneSpec::demo(8, 168, 112, 3));
     let (images, cameras) = scene_views(&scene);
     let views = Views { images: &images, cameras: &cameras };
     let range = DepthRange::from_baselines(&cameras).unwrap();

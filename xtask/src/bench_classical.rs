@@ -17,7 +17,7 @@ pub fn run(args: &[String]) -> Result<(), String> {
         .map_err(|e| format!("--hypotheses: {e}"))?;
     let gpu = Gpu::new().map_err(|e| e.to_string())?;
     println!("adapter: {}", gpu.report);
-    let scene = render(&SceneSpec { views, width, height, seed: 1 });
+    let scene = render(&SceneSpec::demo(views, width, height, 1));
     let mut images = Vec::new();
     for view in &scene.views {
         for c in 0..3 {

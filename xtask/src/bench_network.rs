@@ -72,7 +72,7 @@ pub fn run(args: &[String]) -> Result<(), String> {
     }
     let mut runs = Vec::new();
     for v in views {
-        let scene = render(&SceneSpec { views: v, width, height, seed: 1 });
+        let scene = render(&SceneSpec::demo(v, width, height, 1));
         let mut images = Vec::new();
         for view in &scene.views {
             for c in 0..3 {

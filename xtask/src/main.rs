@@ -4,6 +4,7 @@ mod bench_classical;
 mod bench_kernels;
 mod bench_network;
 mod bench_spatial;
+mod training_scenes;
 
 use std::process::ExitCode;
 
@@ -20,6 +21,10 @@ tasks:
         the network forward with random weights: a table of seconds, GFLOP/s and peak
         memory per stage and per view for each view count, next to the FMA peak
         measured before and after each forward
+  training-scenes --count N [--views V] [--size HxW] [--seed S] --out DIR
+        N generated scenes of the tune split (seeds S.., every family in turn; default
+        8 views at 476x644, seed 0): COLMAP text model, PNGs, ground-truth depth .npy and
+        scene.json each, and DIR/scenes.json; held-out seeds are refused
   init-weights --config tiny|base --seed N --out FILE
         deterministic random S2S-MVS weights (safetensors, MODEL.md §6)
   check-ply FILE
@@ -33,6 +38,7 @@ fn main() -> ExitCode {
         Some("bench-network") => bench_network::run(&args[1..]),
         Some("bench-kernels") => bench_kernels::run(&args[1..]),
         Some("init-weights") => init_weights(&args[1..]),
+        Some("training-scenes") => training_scenes::run(&args[1..]),
         Some("check-ply") => check_ply(&args[1..]),
         Some("-h" | "--help") => {
             println!("{USAGE}");

@@ -42,7 +42,7 @@ impl Fixture {
     fn new(config: Config) -> Fixture {
         let gpu = Gpu::new().expect("a GPU adapter (lavapipe on CI)");
         let model = Model::from_tensors(config.clone(), init_weights(&config, 1)).unwrap();
-        let scene = render(&SceneSpec { views: 3, width: 84, height: 56, seed: 2 });
+        let scene = render(&SceneSpec::demo(3, 84, 56, 2));
         let cams: Vec<Camera> = scene.views.iter().map(|v| v.camera).collect();
         let cameras = rebase_to_first_view(&cams);
         let (w, h) = (84usize, 56usize);

@@ -24,7 +24,7 @@ use std::sync::OnceLock;
 mod common;
 use common::copy_dir;
 
-const SMALL: SceneSpec = SceneSpec { views: 4, width: 168, height: 112, seed: 1 };
+const SMALL: SceneSpec = SceneSpec::demo(4, 168, 112, 1);
 const FULL_SIZE: ProcessingSize = ProcessingSize { height: 112, width: 168 };
 const THIRD_SIZE: ProcessingSize = ProcessingSize { height: 56, width: 84 };
 

@@ -42,8 +42,9 @@ impl From<OutputError> for WriteError {
     }
 }
 
-/// Writes `dir/images/<name>` (PNG), `dir/gt/<stem>.npy` (`f32 [H, W]` depth) and the
-/// COLMAP text model `dir/sparse/{cameras,images,points3D}.txt`. `dir` is created if
+/// Writes `dir/images/<name>` (PNG), `dir/gt/<stem>.npy` (`f32 [H, W]` depth), the
+/// COLMAP text model `dir/sparse/{cameras,images,points3D}.txt` and `dir/scene.json`
+/// (family, seed, split, views, size and sparse point count). `dir` is created if
 /// needed; files of the same names are replaced, each atomically.
 pub fn write_scene(scene: &SyntheticScene, dir: &Path) -> Result<(), WriteError> {
     let out = OutputDir::create(dir, true)?;
@@ -62,7 +63,24 @@ pub fn write_scene(scene: &SyntheticScene, dir: &Path) -> Result<(), WriteError>
     write_atomic(&out.path("sparse/cameras.txt")?, model.cameras.as_bytes())?;
     write_atomic(&out.path("sparse/images.txt")?, model.images.as_bytes())?;
     write_atomic(&out.path("sparse/points3D.txt")?, model.points.as_bytes())?;
+    write_atomic(&out.path("scene.json")?, description(scene).as_bytes())?;
     Ok(())
+}
+
+/// `scene.json`: what the scene is, for people and for tools that group scenes.
+fn description(scene: &SyntheticScene) -> String {
+    let s = &scene.spec;
+    format!(
+        "{{\n  \"family\": \"{}\",\n  \"seed\": {},\n  \"split\": \"{}\",\n  \"views\": {},\n  \
+         \"width\": {},\n  \"height\": {},\n  \"sparse_points\": {}\n}}\n",
+        s.family.name(),
+        s.seed,
+        crate::Split::of(s.seed),
+        scene.views.len(),
+        s.width,
+        s.height,
+        scene.points.len()
+    )
 }
 
 /// The three files of a COLMAP text model. Numbers are written with Rust's shortest

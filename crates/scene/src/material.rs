@@ -22,6 +22,25 @@ const AMBIENT: f64 = 0.3;
 const KEY: f64 = 0.65;
 const FILL: f64 = 0.25;
 
+/// What a surface's albedo pattern gives a matcher.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Texture {
+    /// Colour noise at every scale from 2 to 50 px, stripes and spots: the demo's.
+    Strong,
+    /// Low-contrast noise at 10 px and coarser only: under 8-bit rounding and sensor
+    /// noise, most 8x8 blocks hold little more than noise.
+    Weak,
+    /// A regular brick pattern 10-20 px a period, nearly the same in every period: the
+    /// cost has a peak every period along the epipolar line.
+    Repetitive,
+}
+
+/// Weak texture: the noise's spacing, octaves and gain, and its contrast.
+const WEAK_SPACING: f64 = 0.6;
+const WEAK_OCTAVES: u32 = 4;
+const WEAK_GAIN: f64 = 0.7;
+const WEAK_CONTRAST: f64 = 0.3;
+
 pub(crate) struct Material {
     base: DVec3,
     noise_key: u32,
@@ -29,11 +48,20 @@ pub(crate) struct Material {
     stripe_axis: DVec3,
     stripe_frequency: f64,
     spot_cell: f64,
+    texture: Texture,
+    /// Brick width and height (scene units) of the repetitive pattern.
+    brick: (f64, f64),
 }
 
 impl Material {
-    /// A material of colour `base` (linear RGB) whose pattern parameters come from `draw`.
+    /// A strong-texture material of colour `base` (linear RGB) whose pattern parameters
+    /// come from `draw`: the demo's materials, drawn in the demo's order.
     pub(crate) fn new(base: DVec3, draw: &mut Stream) -> Self {
+        Self::with_texture(base, Texture::Strong, draw)
+    }
+
+    /// A material with `texture`; the strong one draws exactly what [`Material::new`] does.
+    pub(crate) fn with_texture(base: DVec3, texture: Texture, draw: &mut Stream) -> Self {
         let stripe_axis =
             DVec3::new(draw.uniform(-1.0, 1.0), draw.uniform(-1.0, 1.0), draw.uniform(-1.0, 1.0))
                 .try_normalize()
@@ -46,12 +74,56 @@ impl Material {
             stripe_axis,
             stripe_frequency: draw.uniform(2.5, 5.0),
             spot_cell: draw.uniform(0.1, 0.18),
+            texture,
+            brick: match texture {
+                Texture::Repetitive => {
+                    let width = draw.uniform(0.12, 0.2);
+                    (width, width * draw.uniform(0.45, 0.6))
+                }
+                _ => (0.0, 0.0),
+            },
         }
     }
 
-    /// Linear-RGB albedo at surface point `p`: multi-scale colour noise, plus warped
-    /// stripes and round spots for the sharp edges that smooth noise lacks.
-    pub(crate) fn albedo(&self, p: DVec3) -> DVec3 {
+    /// Linear-RGB albedo at surface point `p` with unit normal `normal`.
+    pub(crate) fn albedo(&self, p: DVec3, normal: DVec3) -> DVec3 {
+        match self.texture {
+            Texture::Strong => self.strong(p),
+            Texture::Weak => {
+                let n = fbm(self.noise_key, p, WEAK_SPACING, WEAK_OCTAVES, WEAK_GAIN);
+                let tint =
+                    DVec3::new(1.0 + 0.25 * WEAK_CONTRAST * n.y, 1.0, 1.0 + 0.25 * WEAK_CONTRAST * n.z);
+                (self.base * tint * (1.0 + WEAK_CONTRAST * n.x)).clamp(DVec3::ZERO, DVec3::ONE)
+            }
+            Texture::Repetitive => self.bricks(p, normal),
+        }
+    }
+
+    /// Bricks in the plane across the normal's dominant axis (a triplanar mapping), rows
+    /// offset by half a brick, mortar lines dark; a faint coarse noise keeps periods from
+    /// being bit-identical, as real repeated patterns are not.
+    fn bricks(&self, p: DVec3, normal: DVec3) -> DVec3 {
+        let a = normal.abs();
+        let (u, v) = if a.y >= a.x && a.y >= a.z {
+            (p.x, p.z)
+        } else if a.x >= a.z {
+            (p.z, p.y)
+        } else {
+            (p.x, p.y)
+        };
+        let (width, height) = self.brick;
+        let row = floor_i32(v / height);
+        let along = u / width + 0.5 * (row & 1) as f64;
+        let (fu, fv) = (along - floor_i32(along) as f64, v / height - row as f64);
+        let n = fbm(self.noise_key, p, 1.0, 2, 0.5);
+        let mortar = fu < 0.08 || fv < 0.14;
+        let shade = if mortar { 0.3 } else { 0.9 + 0.05 * n.x };
+        (self.base * shade).clamp(DVec3::ZERO, DVec3::ONE)
+    }
+
+    /// Multi-scale colour noise, plus warped stripes and round spots for the sharp edges
+    /// that smooth noise lacks.
+    fn strong(&self, p: DVec3) -> DVec3 {
         let n = fbm(self.noise_key, p, NOISE_SPACING, NOISE_OCTAVES, NOISE_GAIN);
         let brightness = (0.62 + 1.1 * n.x).clamp(0.08, 1.25);
         let tint = DVec3::new(1.0 + 0.4 * n.y, 1.0 - 0.2 * (n.y + n.z), 1.0 + 0.4 * n.z);

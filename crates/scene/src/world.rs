@@ -5,9 +5,10 @@
 //! The three planes are unbounded, so every ray a forward-looking camera casts that
 //! misses the objects ends on a wall or the floor: ground-truth depth is dense.
 
-use crate::material::{shade, Material};
+use crate::material::{shade, Material, Texture};
 use crate::noise::{derive, Stream};
 use glam::DVec3;
+use std::f64::consts::PI;
 
 pub(crate) const BACK_WALL_Z: f64 = -3.0;
 pub(crate) const LEFT_WALL_X: f64 = -2.2;
@@ -78,6 +79,19 @@ enum Shape {
 }
 
 impl Shape {
+    /// A lower bound on the distance from `p` to the solid (for a plane, to the
+    /// half-space behind it), negative inside.
+    fn clearance(&self, p: DVec3) -> f64 {
+        match *self {
+            Shape::Plane { normal, offset } => normal.dot(p) - offset,
+            Shape::Sphere { centre, radius } => p.distance(centre) - radius,
+            Shape::Box(ref b) => {
+                let local = b.unyaw(p - b.centre).abs() - b.half;
+                local.max(DVec3::ZERO).length() + local.max_element().min(0.0)
+            }
+        }
+    }
+
     /// Nearest entry point of the ray `origin + t dir` with `t > MIN_T`, and the outward
     /// unit normal there. Rays starting inside a box or sphere are not needed (cameras
     /// stand in free space), so only entries count.
@@ -207,6 +221,35 @@ impl World {
         World { objects }
     }
 
+    /// A generated scene of `layout`, each surface's texture drawn from `textures`, and
+    /// the stage its cameras stand on. Everything is drawn from sub-streams of `seed_key`.
+    pub(crate) fn generate(layout: Layout, textures: Textures, seed_key: u32) -> (World, Stage) {
+        let mut place = Stream::new(derive(seed_key, 11));
+        let mut paint = Stream::new(derive(seed_key, 12));
+        let (shapes, stage) = match layout {
+            Layout::Room => room(&mut place),
+            Layout::Clutter => clutter(&mut place),
+            Layout::DepthExtent => depth_extent(&mut place),
+        };
+        let objects = shapes
+            .into_iter()
+            .map(|shape| {
+                let base =
+                    DVec3::new(paint.uniform(0.12, 0.8), paint.uniform(0.12, 0.8), paint.uniform(0.12, 0.8));
+                let texture = textures.pick(&mut paint);
+                Object { shape, material: Material::with_texture(base, texture, &mut paint) }
+            })
+            .collect();
+        (World { objects }, stage)
+    }
+
+    /// Removes every surface a camera centre stands inside, behind or within `margin` of
+    /// (a wall behind a swung-out orbit camera, a box a forward rig drives into), so
+    /// that any rig can be placed in any layout.
+    pub(crate) fn clear_around(&mut self, centres: &[DVec3], margin: f64) {
+        self.objects.retain(|o| centres.iter().all(|&c| o.shape.clearance(c) > margin));
+    }
+
     /// The nearest surface along `origin + t dir`, `t > 0`.
     pub(crate) fn cast(&self, origin: DVec3, dir: DVec3) -> Option<Hit> {
         let mut best: Option<Hit> = None;
@@ -222,8 +265,182 @@ impl World {
 
     /// Linear radiance leaving surface point `point` of `hit`'s object (view-independent).
     pub(crate) fn radiance(&self, point: DVec3, hit: &Hit) -> DVec3 {
-        shade(self.objects[hit.object].material.albedo(point), hit.normal)
+        shade(self.objects[hit.object].material.albedo(point, hit.normal), hit.normal)
     }
+}
+
+/// Where the cameras stand: view 0's eye, the point the rigs centre on and their
+/// distance (the scale of every baseline).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Stage {
+    pub(crate) eye: DVec3,
+    pub(crate) target: DVec3,
+    pub(crate) distance: f64,
+}
+
+impl Stage {
+    /// The stage seen from `azimuth` and `elevation` (radians) at `distance` from `target`.
+    pub(crate) fn around(target: DVec3, azimuth: f64, elevation: f64, distance: f64) -> Stage {
+        let direction =
+            DVec3::new(azimuth.sin() * elevation.cos(), elevation.sin(), azimuth.cos() * elevation.cos());
+        Stage { eye: target + distance * direction, target, distance }
+    }
+}
+
+/// The generated layouts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Layout {
+    /// A room corner with a random handful of boxes and spheres, walls at random places.
+    Room,
+    /// Many boxes, spheres and thin poles spread through depth, hiding each other.
+    Clutter,
+    /// Tall objects one to two units from the cameras in front of a wall 25-40 away.
+    DepthExtent,
+}
+
+/// How surfaces get their textures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Textures {
+    All(Texture),
+    /// Mostly strong, a fifth weak, a fifth repetitive.
+    Mixed,
+}
+
+impl Textures {
+    fn pick(self, draw: &mut Stream) -> Texture {
+        match self {
+            Textures::All(t) => t,
+            Textures::Mixed => match draw.uniform(0.0, 1.0) {
+                u if u < 0.6 => Texture::Strong,
+                u if u < 0.8 => Texture::Weak,
+                _ => Texture::Repetitive,
+            },
+        }
+    }
+}
+
+/// A plane through `offset · normal`'s points with `normal` facing the cameras.
+fn plane(normal: DVec3, offset: f64) -> Shape {
+    Shape::Plane { normal, offset }
+}
+
+/// A box standing on the floor at `(x, z)`, `size` its full extents, `yaw` in radians.
+fn standing_box(x: f64, z: f64, size: DVec3, yaw: f64) -> Shape {
+    let (sin, cos) = yaw.sin_cos();
+    Shape::Box(Cuboid { centre: DVec3::new(x, size.y / 2.0, z), half: size / 2.0, cos, sin })
+}
+
+fn sphere_on_floor(x: f64, z: f64, radius: f64) -> Shape {
+    Shape::Sphere { centre: DVec3::new(x, radius, z), radius }
+}
+
+/// Whole numbers `lo..=hi`, uniformly.
+fn count(draw: &mut Stream, lo: usize, hi: usize) -> usize {
+    lo + ((draw.uniform(0.0, 1.0) * (hi - lo + 1) as f64) as usize).min(hi - lo)
+}
+
+/// A right wall (near half the time, else far) and a far front wall, so that views
+/// turned far to the side or swung round still see a surface in every pixel.
+fn enclose(shapes: &mut Vec<Shape>, draw: &mut Stream) {
+    let right = if draw.uniform(0.0, 1.0) < 0.5 { draw.uniform(2.2, 3.2) } else { draw.uniform(6.0, 10.0) };
+    shapes.push(plane(-DVec3::X, -right));
+    shapes.push(plane(-DVec3::Z, -draw.uniform(10.0, 14.0)));
+}
+
+/// The demo's kind of room, drawn afresh: floor and walls (`enclose`), 3-6 boxes and 2-5 spheres (some on a box), seen from in front.
+fn room(draw: &mut Stream) -> (Vec<Shape>, Stage) {
+    let back = draw.uniform(-4.0, -2.6);
+    let left = draw.uniform(-3.2, -2.0);
+    let mut shapes = vec![plane(DVec3::Y, 0.0), plane(DVec3::Z, back), plane(DVec3::X, left)];
+    enclose(&mut shapes, draw);
+    let mut tops = Vec::new();
+    for _ in 0..count(draw, 3, 6) {
+        let size = DVec3::new(draw.uniform(0.3, 1.0), draw.uniform(0.2, 1.4), draw.uniform(0.3, 1.0));
+        let (x, z) = (draw.uniform(left + 0.5, 1.8), draw.uniform(back + 0.5, 0.8));
+        tops.push(DVec3::new(x, size.y, z));
+        shapes.push(standing_box(x, z, size, draw.uniform(0.0, PI / 2.0)));
+    }
+    for _ in 0..count(draw, 2, 5) {
+        let radius = draw.uniform(0.15, 0.5);
+        if draw.uniform(0.0, 1.0) < 0.3 {
+            let top = tops[count(draw, 0, tops.len() - 1)];
+            shapes.push(Shape::Sphere { centre: top + radius.min(0.2) * DVec3::Y, radius: radius.min(0.2) });
+        } else {
+            shapes.push(sphere_on_floor(
+                draw.uniform(left + 0.5, 1.8),
+                draw.uniform(back + 0.5, 0.8),
+                radius,
+            ));
+        }
+    }
+    let target = DVec3::new(draw.uniform(-0.4, 0.4), draw.uniform(0.3, 0.6), draw.uniform(-1.0, -0.3));
+    let stage = Stage::around(
+        target,
+        draw.uniform(-20.0, 25.0).to_radians(),
+        draw.uniform(15.0, 32.0).to_radians(),
+        draw.uniform(4.2, 5.6),
+    );
+    (shapes, stage)
+}
+
+/// 16-24 objects between the back wall and two units before the cameras: boxes,
+/// spheres and thin poles, so that most pixels lie near an occlusion boundary.
+fn clutter(draw: &mut Stream) -> (Vec<Shape>, Stage) {
+    let mut shapes = vec![plane(DVec3::Y, 0.0), plane(DVec3::Z, -3.5), plane(DVec3::X, -2.6)];
+    enclose(&mut shapes, draw);
+    for _ in 0..count(draw, 16, 24) {
+        let (x, z) = (draw.uniform(-2.2, 2.2), draw.uniform(-3.2, 1.6));
+        let kind = draw.uniform(0.0, 1.0);
+        shapes.push(if kind < 0.4 {
+            let size = DVec3::new(draw.uniform(0.2, 0.6), draw.uniform(0.2, 1.0), draw.uniform(0.2, 0.6));
+            standing_box(x, z, size, draw.uniform(0.0, PI / 2.0))
+        } else if kind < 0.7 {
+            sphere_on_floor(x, z, draw.uniform(0.1, 0.35))
+        } else {
+            let side = draw.uniform(0.05, 0.12);
+            standing_box(x, z, DVec3::new(side, draw.uniform(0.8, 2.0), side), draw.uniform(0.0, PI / 2.0))
+        });
+    }
+    let target = DVec3::new(draw.uniform(-0.3, 0.3), draw.uniform(0.4, 0.6), draw.uniform(-0.8, -0.3));
+    let stage = Stage::around(
+        target,
+        draw.uniform(-15.0, 15.0).to_radians(),
+        draw.uniform(15.0, 28.0).to_radians(),
+        draw.uniform(4.6, 5.6),
+    );
+    (shapes, stage)
+}
+
+/// Floor and a far wall 25-40 units away; 2-3 tall objects 1.2-2.5 units in front of
+/// view 0, 3-5 in the middle distance and 2-4 large ones far away.
+fn depth_extent(draw: &mut Stream) -> (Vec<Shape>, Stage) {
+    let eye = DVec3::new(draw.uniform(-0.3, 0.3), draw.uniform(0.9, 1.3), 3.0);
+    let target = DVec3::new(draw.uniform(-1.0, 1.0), draw.uniform(0.3, 0.7), -8.0);
+    let mut shapes = vec![plane(DVec3::Y, 0.0), plane(DVec3::Z, -draw.uniform(25.0, 40.0))];
+    let forward = (target - eye).normalize();
+    let mut place =
+        |draw: &mut Stream, ahead: (f64, f64), spread: f64, size: (f64, f64), height: (f64, f64)| {
+            let along = draw.uniform(ahead.0, ahead.1);
+            let at = eye + along * forward;
+            let (x, z) = (at.x + draw.uniform(-spread, spread) * along, at.z);
+            let side = draw.uniform(size.0, size.1);
+            let dims = DVec3::new(side, draw.uniform(height.0, height.1), side * draw.uniform(0.6, 1.4));
+            shapes.push(if draw.uniform(0.0, 1.0) < 0.7 {
+                standing_box(x, z, dims, draw.uniform(0.0, PI / 2.0))
+            } else {
+                sphere_on_floor(x, z, 0.5 * side)
+            });
+        };
+    for _ in 0..count(draw, 2, 3) {
+        place(draw, (1.2, 2.5), 0.35, (0.25, 0.5), (0.6, 1.4));
+    }
+    for _ in 0..count(draw, 3, 5) {
+        place(draw, (4.0, 11.0), 0.4, (0.5, 1.5), (0.5, 2.0));
+    }
+    for _ in 0..count(draw, 2, 4) {
+        place(draw, (14.0, 24.0), 0.45, (2.0, 5.0), (2.0, 6.0));
+    }
+    (shapes, Stage { eye, target, distance: eye.distance(target) })
 }
 
 #[cfg(test)]

@@ -7,7 +7,7 @@ use std::fs;
 use std::path::{Path, PathBuf};
 
 fn small(seed: u64) -> SceneSpec {
-    SceneSpec { views: 4, width: 168, height: 112, seed }
+    SceneSpec::demo(4, 168, 112, seed)
 }
 
 /// A fresh folder under the system temp dir, removed on drop.
@@ -65,7 +65,7 @@ fn same_seed_gives_identical_bytes_and_another_seed_differs() {
 
 #[test]
 fn ground_truth_covers_nearly_every_pixel_at_any_aspect() {
-    let specs = [small(1), SceneSpec { views: 3, width: 40, height: 96, seed: 2 }];
+    let specs = [small(1), SceneSpec::demo(3, 40, 96, 2)];
     for spec in specs {
         for view in render(&spec).views {
             assert_eq!(view.depth.len(), (spec.width * spec.height) as usize);

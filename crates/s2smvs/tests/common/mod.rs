@@ -14,7 +14,7 @@ use std::process::Command;
 use std::sync::OnceLock;
 
 /// 3 views of the synthetic room, small enough that a full run takes seconds on lavapipe.
-pub const SCENE: SceneSpec = SceneSpec { views: 3, width: 112, height: 84, seed: 7 };
+pub const SCENE: SceneSpec = SceneSpec::demo(3, 112, 84, 7);
 
 /// A fresh, empty folder for one test of `table` (a test binary's name).
 pub fn fresh_dir(table: &str, label: &str) -> PathBuf {
