@@ -4,6 +4,7 @@ mod bench_classical;
 mod bench_kernels;
 mod bench_network;
 mod bench_spatial;
+mod eval_suite;
 mod training_scenes;
 
 use std::process::ExitCode;
@@ -21,6 +22,12 @@ tasks:
         the network forward with random weights: a table of seconds, GFLOP/s and peak
         memory per stage and per view for each view count, next to the FMA peak
         measured before and after each forward
+  eval-suite [--split tune|heldout] [--size HxW] [--views V] [--per-family N] [--families a,b]
+             [--sparse both|with|without] [--monstree DIR] [--monstree-size HxW] [--no-monstree]
+             [--keep] [--out DIR]
+        the classical mode on one split's generated scenes (every family, with and without
+        sparse points) and on ../shared/data/monstree: MODEL.md §7 metrics per scene, medians
+        per family, AUSE (default tune, 476x644, 8 views, 1 scene per family, target/eval-suite)
   training-scenes --count N [--views V] [--size HxW] [--seed S] --out DIR
         N generated scenes of the tune split (seeds S.., every family in turn; default
         8 views at 476x644, seed 0): COLMAP text model, PNGs, ground-truth depth .npy and
@@ -39,6 +46,7 @@ fn main() -> ExitCode {
         Some("bench-kernels") => bench_kernels::run(&args[1..]),
         Some("init-weights") => init_weights(&args[1..]),
         Some("training-scenes") => training_scenes::run(&args[1..]),
+        Some("eval-suite") => eval_suite::run(&args[1..]),
         Some("check-ply") => check_ply(&args[1..]),
         Some("-h" | "--help") => {
             println!("{USAGE}");

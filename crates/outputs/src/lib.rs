@@ -28,7 +28,7 @@ pub use colmap_dense::{normals_from_depth, normals_to_world};
 pub use depth_vis::depth_to_turbo_png;
 pub use error::OutputError;
 pub use fusion::{fuse, Fused, FusionCounts, FusionParams, FusionView};
-pub use metrics::{evaluate, format_table, EvalView, Metrics};
+pub use metrics::{ause, evaluate, format_table, EvalView, Metrics};
 pub use ply::{read_ply, write_ply, PlyPoint};
 
 #[cfg(test)]

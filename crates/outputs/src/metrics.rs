@@ -1,5 +1,6 @@
 //! The evaluation of MODEL.md §7: scale-normalised point-map accuracy (AUC of the relative
-//! point error), coverage, and the Robust-MVD depth metrics.
+//! point error), coverage, the Robust-MVD depth metrics (over all scored pixels and over
+//! the pixels the prediction kept) and, given a confidence map, AUSE.
 //!
 //! Point maps are `P = c + D · ray(pixel centre)` in the view-0 frame, so every camera must
 //! already be re-expressed relative to view 0 ([`rebase_to_first_view`]). Each of the
@@ -22,12 +23,14 @@ use std::fmt::Write;
 
 const INLIER_RATIO: f64 = 1.03;
 
-/// One view to score: its camera (rebased to view 0) and depth maps at the camera's size.
+/// One view to score: its camera (rebased to view 0), depth maps at the camera's size
+/// and, optionally, the prediction's confidence (higher is surer).
 #[derive(Debug, Clone, Copy)]
 pub struct EvalView<'a> {
     camera: Camera,
     predicted: &'a [f32],
     ground_truth: &'a [f32],
+    confidence: Option<&'a [f32]>,
 }
 
 impl<'a> EvalView<'a> {
@@ -50,12 +53,30 @@ impl<'a> EvalView<'a> {
                 )));
             }
         }
-        Ok(Self { camera, predicted, ground_truth })
+        Ok(Self { camera, predicted, ground_truth, confidence: None })
+    }
+
+    /// The same view with the prediction's confidence map (`[H, W]`), which AUSE ranks
+    /// pixels by; a non-finite confidence counts as the lowest.
+    pub fn with_confidence(self, view: usize, confidence: &'a [f32]) -> Result<Self, OutputError> {
+        if confidence.len() != self.predicted.len() {
+            return Err(OutputError::input(format!(
+                "evaluation view {view}: the confidence map has {} values, the depth map {}",
+                confidence.len(),
+                self.predicted.len()
+            )));
+        }
+        Ok(Self { confidence: Some(confidence), ..self })
     }
 
     /// `(predicted, ground truth)` world points of every pixel with valid ground truth, the
     /// prediction `None` where invalid, with the ground-truth depth.
     fn scored_pixels(&self) -> impl Iterator<Item = (Option<(DVec3, f64)>, DVec3, f64)> + '_ {
+        self.scored_pixels_indexed().map(|(_, pred, gt, depth)| (pred, gt, depth))
+    }
+
+    /// The same with each pixel's index.
+    fn scored_pixels_indexed(&self) -> impl Iterator<Item = (usize, Option<(DVec3, f64)>, DVec3, f64)> + '_ {
         let w = self.camera.width as usize;
         let centre = self.camera.centre();
         let ray_matrix = self.camera.ray_matrix();
@@ -63,8 +84,23 @@ impl<'a> EvalView<'a> {
             let gt = valid(gt)?;
             let ray = ray_matrix * DVec3::new((i % w) as f64 + 0.5, (i / w) as f64 + 0.5, 1.0);
             let predicted = valid(pred).map(|d| (centre + d * ray, d));
-            Some((predicted, centre + gt * ray, gt))
+            Some((i, predicted, centre + gt * ray, gt))
         })
+    }
+
+    /// `(confidence, AbsRel error)` of the pixels valid in both, in pixel order; None
+    /// without a confidence map.
+    fn ranked_errors(&self) -> Option<Vec<(f32, f64)>> {
+        let confidence = self.confidence?;
+        Some(
+            self.scored_pixels_indexed()
+                .filter_map(|(i, pred, _, gt)| {
+                    let (_, d) = pred?;
+                    let c = confidence[i];
+                    Some((if c.is_finite() { c } else { f32::NEG_INFINITY }, (d - gt).abs() / gt))
+                })
+                .collect(),
+        )
     }
 }
 
@@ -86,6 +122,14 @@ pub struct Metrics {
     pub abs_rel: f64,
     /// Share of scored pixels with `max(D/D̂, D̂/D) < 1.03`.
     pub inlier_103: f64,
+    /// AbsRel and the inlier ratio over the pixels with a prediction only (MODEL.md §7:
+    /// what a filtered output claims; NaN where it kept none).
+    pub abs_rel_kept: f64,
+    pub inlier_103_kept: f64,
+    /// AUSE of AbsRel over the pixels valid in both ([`ause`]), and that of a random
+    /// order; NaN without a confidence map.
+    pub ause: f64,
+    pub ause_random: f64,
     /// Pixels with valid ground truth.
     pub scored_pixels: u64,
 }
@@ -112,8 +156,11 @@ impl Tally {
         self.inliers += other.inliers;
     }
 
-    fn metrics(&self) -> Metrics {
+    fn metrics(&self, ranked: Option<Vec<(f32, f64)>>) -> Metrics {
         let n = self.scored as f64;
+        let kept = self.covered as f64;
+        let missed = (self.scored - self.covered) as f64;
+        let (ause, ause_random) = ranked.map_or((f64::NAN, f64::NAN), ause);
         // 0/0 is NaN: an empty view has no score, not a perfect or a zero one.
         Metrics {
             auc_05: self.auc_05 / n,
@@ -121,9 +168,50 @@ impl Tally {
             coverage: self.covered as f64 / n,
             abs_rel: self.abs_rel / n,
             inlier_103: self.inliers as f64 / n,
+            // Every missed pixel added exactly 1 to the AbsRel sum.
+            abs_rel_kept: (self.abs_rel - missed) / kept,
+            inlier_103_kept: self.inliers as f64 / kept,
+            ause,
+            ause_random,
             scored_pixels: self.scored,
         }
     }
+}
+
+/// Fractions of the pixels removed, 0, 0.02, …, 0.98, as `k / AUSE_STEPS`.
+const AUSE_STEPS: usize = 50;
+
+/// AUSE (MODEL.md §7) of `(confidence, error)` pairs in pixel order, and the AUSE of a
+/// random order (`∫ (E(0) − E_o(f)) df`). `E(f)` is the mean error of the pixels left
+/// after removing the first `⌊f N⌋` of an order: for the confidence, ascending
+/// confidence with ties in pixel order (a stable sort); for the oracle, descending
+/// error. The integral runs over `f = 0, 0.02, …, 0.98` by the trapezoid rule. NaN
+/// for no pixels.
+pub fn ause(mut pairs: Vec<(f32, f64)>) -> (f64, f64) {
+    let n = pairs.len();
+    if n == 0 {
+        return (f64::NAN, f64::NAN);
+    }
+    // Mean of the last n − m values of `errors` for each m removed, from suffix sums.
+    let curve = |errors: &[f64]| -> Vec<f64> {
+        let mut suffix = vec![0.0; n + 1];
+        for i in (0..n).rev() {
+            suffix[i] = suffix[i + 1] + errors[i];
+        }
+        (0..AUSE_STEPS).map(|k| k * n / AUSE_STEPS).map(|m| suffix[m] / (n - m) as f64).collect()
+    };
+    pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let by_confidence = curve(&pairs.iter().map(|p| p.1).collect::<Vec<_>>());
+    let mut errors: Vec<f64> = pairs.iter().map(|p| p.1).collect();
+    errors.sort_by(|a, b| b.total_cmp(a));
+    let oracle = curve(&errors);
+    let trapezoid = |g: &dyn Fn(usize) -> f64| {
+        let h = 1.0 / AUSE_STEPS as f64;
+        (0..AUSE_STEPS - 1).map(|k| 0.5 * h * (g(k) + g(k + 1))).sum::<f64>()
+    };
+    let ause = trapezoid(&|k| by_confidence[k] - oracle[k]);
+    let random = trapezoid(&|k| oracle[0] - oracle[k]);
+    (ause, random)
 }
 
 /// Per-view metrics and the scene's pooled metrics.
@@ -142,6 +230,7 @@ pub fn evaluate(views: &[EvalView]) -> (Vec<Metrics>, Metrics) {
     // point as infinitely wrong rather than divide by zero.
     let comparable = pred_scale > 0.0 && gt_scale > 0.0 && pred_scale.is_finite() && gt_scale.is_finite();
     let mut overall = Tally::default();
+    let mut overall_ranked = views.iter().all(|v| v.confidence.is_some()).then(Vec::new);
     let per_view = views
         .iter()
         .map(|view| {
@@ -164,17 +253,33 @@ pub fn evaluate(views: &[EvalView]) -> (Vec<Metrics>, Metrics) {
                 t.inliers += ((gt_depth / depth).max(depth / gt_depth) < INLIER_RATIO) as u64;
             }
             overall.add(&t);
-            t.metrics()
+            let ranked = view.ranked_errors();
+            if let (Some(all), Some(r)) = (overall_ranked.as_mut(), ranked.as_ref()) {
+                all.extend_from_slice(r);
+            }
+            t.metrics(ranked)
         })
         .collect();
-    (per_view, overall.metrics())
+    (per_view, overall.metrics(overall_ranked))
 }
 
-/// A plain-text table, one row per view and an `all` row; empty views show `-`.
+/// A plain-text table, one row per view and an `all` row; empty views (and AUSE without
+/// a confidence) show `-`. `kept` columns score the pixels with a prediction only;
+/// `AUSE/rnd` is AUSE over a random order's.
 pub fn format_table(per_view: &[Metrics], overall: &Metrics) -> String {
     let mut out = format!(
-        "{:<6}{:>10}{:>10}{:>10}{:>10}{:>13}{:>10}\n",
-        "view", "AUC@0.05", "AUC@0.10", "coverage", "AbsRel", "inlier@1.03", "pixels"
+        "{:<6}{:>10}{:>10}{:>10}{:>10}{:>13}{:>10}{:>10}{:>9}{:>10}{:>10}\n",
+        "view",
+        "AUC@0.05",
+        "AUC@0.10",
+        "coverage",
+        "AbsRel",
+        "inlier@1.03",
+        "kept:rel",
+        "kept:in",
+        "AUSE",
+        "AUSE/rnd",
+        "pixels"
     );
     let rows =
         per_view.iter().enumerate().map(|(i, m)| (i.to_string(), m)).chain([("all".to_string(), overall)]);
@@ -188,12 +293,16 @@ pub fn format_table(per_view: &[Metrics], overall: &Metrics) -> String {
         };
         let _ = writeln!(
             out,
-            "{label:<6}{}{}{}{}{}{:>10}",
+            "{label:<6}{}{}{}{}{}{}{}{}{}{:>10}",
             cell(m.auc_05, 10),
             cell(m.auc_10, 10),
             cell(m.coverage, 10),
             cell(m.abs_rel, 10),
             cell(m.inlier_103, 13),
+            cell(m.abs_rel_kept, 10),
+            cell(m.inlier_103_kept, 10),
+            cell(m.ause, 9),
+            cell(m.ause / m.ause_random, 10),
             m.scored_pixels
         );
     }
@@ -270,6 +379,7 @@ mod tests {
         let (per_view, all) = run(&cams, &pred, &gt);
         assert!(close(per_view[0].coverage, 0.5) && close(per_view[0].auc_10, 0.5));
         assert!(close(per_view[0].abs_rel, 0.5) && close(per_view[0].inlier_103, 0.5));
+        assert!(close(per_view[0].abs_rel_kept, 0.0) && close(per_view[0].inlier_103_kept, 1.0));
         assert_eq!(per_view[1].scored_pixels, 46);
         assert!(close(per_view[1].coverage, 23.0 / 46.0));
         assert!(close(all.coverage, 47.0 / 94.0));
@@ -302,6 +412,7 @@ mod tests {
         let none = vec![vec![0.0; 48]; 2];
         let (_, all) = run(&cams, &none, &gt);
         assert_eq!((all.auc_05, all.coverage, all.abs_rel, all.inlier_103), (0.0, 0.0, 1.0, 0.0));
+        assert!(all.abs_rel_kept.is_nan() && all.inlier_103_kept.is_nan());
         let (per_view, all) = run(&cams, &gt, &none);
         assert!(per_view[0].auc_05.is_nan() && all.coverage.is_nan());
         let table = format_table(&per_view, &all);
@@ -318,6 +429,84 @@ mod tests {
         assert_eq!(lines.len(), 4);
         assert!(lines[0].starts_with("view") && lines[0].contains("AUC@0.05"));
         assert!(lines[3].starts_with("all") && lines[3].contains("1.0000") && lines[3].ends_with("96"));
+    }
+
+    #[test]
+    fn kept_pixel_scores_leave_out_what_the_prediction_dropped() {
+        let (cams, gt) = scene(DVec3::new(0.5, 0.0, 0.0));
+        // Half the pixels 10% too far, the other half dropped.
+        let pred: Vec<Vec<f32>> = gt
+            .iter()
+            .map(|d| d.iter().enumerate().map(|(i, v)| if i % 2 == 0 { v * 1.1 } else { 0.0 }).collect())
+            .collect();
+        let (_, all) = run(&cams, &pred, &gt);
+        assert!(close(all.coverage, 0.5) && close(all.abs_rel, 0.5 * 0.1 + 0.5), "{all:?}");
+        assert!(close(all.abs_rel_kept, 0.1) && all.inlier_103_kept == 0.0, "{all:?}");
+        assert!(all.ause.is_nan() && all.ause_random.is_nan(), "no confidence, no AUSE");
+        // 2% too far: every kept pixel is an inlier.
+        let pred: Vec<Vec<f32>> = pred.iter().map(|d| d.iter().map(|v| v / 1.1 * 1.02).collect()).collect();
+        let (_, all) = run(&cams, &pred, &gt);
+        assert!(
+            close(all.abs_rel_kept, 0.02) && close(all.inlier_103_kept, 1.0) && close(all.inlier_103, 0.5)
+        );
+        let none = vec![vec![0.0; 48]; 2];
+        assert!(run(&cams, &none, &gt).1.abs_rel_kept.is_nan());
+    }
+
+    #[test]
+    fn ause_matches_a_hand_computation_and_breaks_ties_by_pixel() {
+        // Errors 0.1, 0.4, 0.2, 0.3 with confidences 0.9, 0.1, 0.5, 0.5. With N = 4, f = k/50
+        // removes ⌊4k/50⌋ pixels: none for k ≤ 12, one for 13..24, two for 25..37, three
+        // from 38. By confidence (pixel 2 before pixel 3 at the tie) the means left are
+        // 0.25, 0.2, 0.2, 0.1; the oracle's 0.25, 0.2, 0.15, 0.1. The gap of 0.05 for
+        // k = 25..37 (13 samples, 12 whole intervals and two halves at 0.02) integrates to
+        // 0.013. The random order's gaps 0, 0.05, 0.1, 0.15 give 0.01 · (2 · 3.7 − 0.15).
+        let pairs = vec![(0.9, 0.1), (0.1, 0.4), (0.5, 0.2), (0.5, 0.3)];
+        let (a, random) = ause(pairs.clone());
+        assert!((a - 0.013).abs() < 1e-12, "{a}");
+        assert!((random - 0.0725).abs() < 1e-12, "{random}");
+        // With the tie the other way round, confidence sorts as well as the oracle.
+        let swapped = vec![pairs[0], pairs[1], pairs[3], pairs[2]];
+        assert!(ause(swapped).0.abs() < 1e-12);
+        // Confidence exactly opposite to the error is worse than random; no pixels: NaN.
+        let inverse: Vec<(f32, f64)> = (0..100).map(|i| (i as f32, i as f64 / 100.0)).collect();
+        let (bad, random) = ause(inverse);
+        assert!(bad > random && random > 0.0, "{bad} {random}");
+        assert!(ause(vec![]).0.is_nan());
+    }
+
+    #[test]
+    fn evaluate_ranks_pooled_pixels_by_the_confidence_maps() {
+        let (cams, gt) = scene(DVec3::new(0.5, 0.0, 0.0));
+        // Errors grow with the pixel index of each view; a confidence that falls with it
+        // sorts them perfectly, one that rises sorts them worst.
+        let pred: Vec<Vec<f32>> = gt
+            .iter()
+            .map(|d| d.iter().enumerate().map(|(i, v)| v * (1.0 + 0.001 * i as f32)).collect())
+            .collect();
+        let falling: Vec<f32> = (0..48).map(|i| 1.0 - i as f32 / 48.0).collect();
+        let rising: Vec<f32> = falling.iter().rev().copied().collect();
+        for (confidence, perfect) in [(&falling, true), (&rising, false)] {
+            let views: Vec<EvalView> = (0..2)
+                .map(|i| {
+                    EvalView::new(i, cams[i], &pred[i], &gt[i])
+                        .unwrap()
+                        .with_confidence(i, confidence)
+                        .unwrap()
+                })
+                .collect();
+            let (per_view, all) = evaluate(&views);
+            for m in per_view.iter().chain([&all]) {
+                assert!(m.ause_random > 0.0);
+                if perfect {
+                    assert!(m.ause.abs() < 1e-7, "{m:?}");
+                } else {
+                    assert!(m.ause > m.ause_random, "{m:?}");
+                }
+            }
+        }
+        let err = EvalView::new(0, cams[0], &pred[0], &gt[0]).unwrap().with_confidence(0, &falling[1..]);
+        assert!(err.unwrap_err().to_string().contains("confidence"));
     }
 
     #[test]

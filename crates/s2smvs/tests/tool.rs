@@ -235,16 +235,29 @@ fn eval_scores_the_reconstruction_against_the_scene() {
     print!("{}", e.table());
     // AbsRel recomputed from the files: the scores come from the right maps.
     let scene = read_scene(small_scene());
-    let (mut sum, mut n) = (0.0, 0);
+    let (mut sum, mut n, mut kept_sum, mut kept) = (0.0, 0, 0.0, 0);
+    let mut ranked = Vec::new();
     for v in &scene.views {
         let pred = map(&out.join(format!("depth/{}.npy", v.stem))).1;
+        let confidence = map(&out.join(format!("confidence/{}.npy", v.stem))).1;
         let truth = map(&small_scene().join(format!("gt/{}.npy", v.stem))).1;
-        for (p, t) in pred.iter().zip(&truth).filter(|(_, t)| **t > 0.0) {
-            sum += if *p > 0.0 { ((p - t) / t).abs() as f64 } else { 1.0 };
+        for ((p, t), c) in pred.iter().zip(&truth).zip(&confidence).filter(|((_, t), _)| **t > 0.0) {
+            let valid = p.is_finite() && *p > 0.0;
+            let err = ((p - t) / t).abs() as f64;
+            sum += if valid { err } else { 1.0 };
             n += 1;
+            if valid {
+                kept_sum += err;
+                kept += 1;
+                ranked.push((*c, err));
+            }
         }
     }
     assert!((sum / n as f64 - e.overall.abs_rel).abs() < 1e-9, "{} vs {}", sum / n as f64, e.overall.abs_rel);
+    assert!((kept_sum / kept as f64 - e.overall.abs_rel_kept).abs() < 1e-9);
+    // AUSE over the pixels valid in both, ranked by the written confidence.
+    let (ause, random) = s2smvs_outputs::ause(ranked);
+    assert!((ause - e.overall.ause).abs() < 1e-9 && (random - e.overall.ause_random).abs() < 1e-9);
     assert_eq!(e.overall.scored_pixels, n);
     let m = &e.overall;
     // Measured at 112x168: coverage 0.985, inliers 0.913, AbsRel 0.027, AUC@0.05 0.773.
@@ -579,28 +592,7 @@ fn monstree_depths_agree_with_the_sparse_points() {
         })
         .collect();
     // Per view: observations, those where we have a depth, those within 5% of it.
-    let mut tally = vec![[0usize; 3]; scene.views.len()];
-    for point in &scene.points {
-        for &v in &point.views {
-            let camera = &scene.views[v].camera;
-            let cam = camera.world_to_camera(point.xyz);
-            let px = camera.camera_to_image(cam);
-            if !(cam.z > 0.0
-                && px.x >= 0.0
-                && px.y >= 0.0
-                && px.x < camera.width as f64
-                && px.y < camera.height as f64)
-            {
-                continue;
-            }
-            let ours = depths[v][px.y as usize * camera.width as usize + px.x as usize] as f64;
-            tally[v][0] += 1;
-            if ours > 0.0 {
-                tally[v][1] += 1;
-                tally[v][2] += ((ours - cam.z).abs() <= 0.05 * cam.z) as usize;
-            }
-        }
-    }
+    let tally = eval::sparse_agreement(&scene, &depths);
     println!("monstree at {size} in {} chunks, {:.0} s:", report.chunks.len(), report.timings.total_seconds);
     println!("{:<14}{:>7}{:>12}{:>14}{:>10}", "view", "chunk", "points", "within 5%", "coverage");
     for ((v, t), r) in scene.views.iter().zip(&tally).zip(&report.views) {
@@ -610,18 +602,19 @@ fn monstree_depths_agree_with_the_sparse_points() {
             v.name,
             r.chunk,
             if anchor { "*" } else { " " },
-            t[0],
-            t[2] as f64 / t[0] as f64,
+            t.observations,
+            t.share(),
             r.valid_share
         );
     }
-    let total = tally.iter().fold([0; 3], |a, t| [a[0] + t[0], a[1] + t[1], a[2] + t[2]]);
-    let agree = total[2] as f64 / total[0] as f64;
-    let agree_where_valid = total[2] as f64 / total[1] as f64;
+    let mut total = eval::SparseAgreement::default();
+    tally.iter().for_each(|t| total.add(t));
+    let agree = total.share();
+    let agree_where_valid = total.within_5_percent as f64 / total.with_depth as f64;
     let coverage = report.views.iter().map(|v| v.valid_share).sum::<f64>() / report.views.len() as f64;
     println!(
         "all: {} observations, {:.3} within 5% ({:.3} of those with a depth), coverage {coverage:.3}, {} fused points",
-        total[0], agree, agree_where_valid, report.fused_points
+        total.observations, agree, agree_where_valid, report.fused_points
     );
     // Measured at 224x168 (7 chunks): 0.898 within 5% with coverage 0.906 (0.932 of the
     // observations with a depth), and 0.898 with coverage 1.0 after a change of the

@@ -59,11 +59,20 @@ pub fn write_scene(scene: &SyntheticScene, dir: &Path) -> Result<(), WriteError>
         let shape = [view.image.height() as usize, view.image.width() as usize];
         npy::write_f32(&out.path(&format!("gt/{stem}.npy"))?, &shape, &view.depth)?;
     }
-    let model = TextModel::new(scene);
-    write_atomic(&out.path("sparse/cameras.txt")?, model.cameras.as_bytes())?;
-    write_atomic(&out.path("sparse/images.txt")?, model.images.as_bytes())?;
-    write_atomic(&out.path("sparse/points3D.txt")?, model.points.as_bytes())?;
+    write_model(scene, &out.root().join("sparse"))?;
     write_atomic(&out.path("scene.json")?, description(scene).as_bytes())?;
+    Ok(())
+}
+
+/// Writes the scene's COLMAP text model alone, `{cameras,images,points3D}.txt` in
+/// `dir` (created if needed): with `scene.points` cleared, the model of a calibrated
+/// rig without sparse points, beside the images [`write_scene`] wrote.
+pub fn write_model(scene: &SyntheticScene, dir: &Path) -> Result<(), WriteError> {
+    let out = OutputDir::create(dir, true)?;
+    let model = TextModel::new(scene);
+    write_atomic(&out.path("cameras.txt")?, model.cameras.as_bytes())?;
+    write_atomic(&out.path("images.txt")?, model.images.as_bytes())?;
+    write_atomic(&out.path("points3D.txt")?, model.points.as_bytes())?;
     Ok(())
 }
 

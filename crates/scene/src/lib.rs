@@ -36,7 +36,7 @@ mod rig;
 pub mod split;
 mod world;
 
-pub use colmap::{write_scene, WriteError};
+pub use colmap::{write_model, write_scene, WriteError};
 pub use family::Family;
 pub use split::Split;
 

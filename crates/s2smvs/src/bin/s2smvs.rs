@@ -58,8 +58,17 @@ fn print_evaluation(e: &Evaluation) {
     print!("{}", e.table());
     let m = &e.overall;
     println!(
-        "overall: AUC@0.05 {:.4}  AUC@0.10 {:.4}  coverage {:.4}  AbsRel {:.4}  inlier(1.03) {:.4}",
-        m.auc_05, m.auc_10, m.coverage, m.abs_rel, m.inlier_103
+        "overall: AUC@0.05 {:.4}  AUC@0.10 {:.4}  coverage {:.4}  AbsRel {:.4}  inlier(1.03) {:.4}  \
+         over the kept pixels: AbsRel {:.4}  inlier(1.03) {:.4}  AUSE {:.4} (random order {:.4})",
+        m.auc_05,
+        m.auc_10,
+        m.coverage,
+        m.abs_rel,
+        m.inlier_103,
+        m.abs_rel_kept,
+        m.inlier_103_kept,
+        m.ause,
+        m.ause_random
     );
     println!("Scores written to {}", e.json.display());
 }
