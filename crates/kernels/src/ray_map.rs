@@ -149,7 +149,7 @@ mod tests {
             let bindings =
                 [(0, params.as_entire_binding()), (1, cameras.binding()), (2, params.as_entire_binding())];
             kernel.shader.dispatch(gpu, pass, "ray_map", &bindings, 64);
-            Ok(())
+            Ok::<_, s2smvs_runtime::GpuError>(())
         });
         match result {
             Err(s2smvs_runtime::GpuError::Validation { stage, .. }) => assert_eq!(stage, "misbound"),

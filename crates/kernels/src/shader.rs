@@ -313,7 +313,7 @@ mod tests {
         s2smvs_runtime::Schedule::new(gpu, false)
             .stage("after failures", |pass| {
                 kernel.accumulate(gpu, pass, 300, &a, &b).unwrap();
-                Ok(())
+                Ok::<_, GpuError>(())
             })
             .unwrap();
         assert_eq!(gpu.read::<f32>(&a).unwrap(), vec![2.0f32; 300]);
@@ -340,7 +340,7 @@ mod tests {
                     for _ in 0..gelus {
                         kernel.gelu(&gpu, pass, 300, &a).unwrap();
                     }
-                    Ok(())
+                    Ok::<_, GpuError>(())
                 })
                 .unwrap()
         };

@@ -45,7 +45,7 @@ pub fn run(gpu: &Gpu, f: impl FnOnce(&mut wgpu::ComputePass<'_>)) {
     schedule
         .stage("test", |pass| {
             f(pass);
-            Ok(())
+            Ok::<_, s2smvs_runtime::GpuError>(())
         })
         .unwrap();
 }

@@ -11,6 +11,6 @@ mod tensor;
 pub use device::{AdapterReport, Gpu, KernelProfile};
 pub use error::GpuError;
 pub use profile::KernelTime;
-pub use schedule::{dispatch_grid, Schedule, StageTiming};
+pub use schedule::{dispatch_grid, stage_totals, Schedule, StageTiming};
 pub use tensor::{MemoryStats, PagedTensor, Tensor, Texels};
 pub use wgpu;

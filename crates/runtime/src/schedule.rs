@@ -42,12 +42,14 @@ impl<'g> Schedule<'g> {
         self.gpu
     }
 
-    /// Runs one stage: `record` encodes its dispatches into the pass it is given.
-    pub fn stage<R>(
+    /// Runs one stage: `record` encodes its dispatches into the pass it is given. Its
+    /// error type is the caller's (a kernel's or an engine's), into which the device's
+    /// own errors convert.
+    pub fn stage<R, E: From<GpuError>>(
         &mut self,
         name: &str,
-        record: impl FnOnce(&mut wgpu::ComputePass<'_>) -> Result<R, GpuError>,
-    ) -> Result<R, GpuError> {
+        record: impl FnOnce(&mut wgpu::ComputePass<'_>) -> Result<R, E>,
+    ) -> Result<R, E> {
         let start = Instant::now();
         let gpu = self.gpu;
         let result = gpu.checked(name, || {
@@ -84,6 +86,19 @@ impl<'g> Schedule<'g> {
     pub fn total_seconds(&self) -> f64 {
         self.stages.iter().map(|s| s.seconds).sum()
     }
+}
+
+/// Seconds per stage name, summed over the submissions that share it (chunks of a
+/// stage), in order of first appearance.
+pub fn stage_totals(stages: &[StageTiming]) -> Vec<(String, f64)> {
+    let mut out: Vec<(String, f64)> = Vec::new();
+    for s in stages {
+        match out.iter_mut().find(|(n, _)| *n == s.name) {
+            Some((_, t)) => *t += s.seconds,
+            None => out.push((s.name.clone(), s.seconds)),
+        }
+    }
+    out
 }
 
 impl Drop for Schedule<'_> {

@@ -1,5 +1,6 @@
 use crate::{Gpu, GpuError};
 use std::collections::HashMap;
+use std::ops::Range;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::ThreadId;
@@ -510,6 +511,24 @@ impl Gpu {
     /// How many items of `item_bytes` fit in one binding.
     pub fn items_per_binding(&self, item_bytes: u64) -> usize {
         (self.binding_limit() / item_bytes.max(1)) as usize
+    }
+
+    /// Consecutive ranges of `items` (views or token rows), each as long as fits one
+    /// binding for a tensor of `item_bytes` per item: the chunks of a stage whose tensor
+    /// `name` would not fit whole. Refuses `name` when one item alone does not fit.
+    pub fn chunks(&self, name: &str, items: u32, item_bytes: u64) -> Result<Vec<Range<u32>>, GpuError> {
+        let per_chunk = self.items_per_binding(item_bytes).min(items.max(1) as usize) as u32;
+        if per_chunk == 0 {
+            return Err(GpuError::TensorTooLarge {
+                name: name.to_string(),
+                bytes: item_bytes,
+                limit: self.binding_limit(),
+            });
+        }
+        Ok((0..items)
+            .step_by(per_chunk as usize)
+            .map(|first| first..(first + per_chunk).min(items))
+            .collect())
     }
 
     /// A uniform buffer holding `value` (not counted: a few bytes each).

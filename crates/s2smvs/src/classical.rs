@@ -17,17 +17,15 @@
 //!
 //! Then depth is upsampled to full size in log depth and turned into point maps.
 
-use crate::EngineError;
-use s2smvs_geometry::{Camera, CellGrid, DepthRange, GlobalGrid, UV_CLAMP, Z_FLOOR_FRACTION};
+use crate::cost_volume::{CostVolume, FeaturePages, GlobalStages, GlobalVolume};
+use crate::{stage, EngineError};
+use s2smvs_geometry::{Camera, CellGrid, DepthRange};
 use s2smvs_kernels::classical_depth::{ClassicalDepth, ClassicalParams, ConsistencyParams};
-use s2smvs_kernels::frustum_bounds::{FrustumBounds, FrustumParams};
-use s2smvs_kernels::global_cost_volume::{GpuFeatures, MultiViewCost, FEATURE_PAGES};
+use s2smvs_kernels::global_cost_volume::{GpuFeatures, FEATURE_PAGES};
 use s2smvs_kernels::ncc_features::{NccFeatures, NccParams};
 use s2smvs_kernels::ray_map::{upload_cameras, RayMap, RayMapParams};
-use s2smvs_kernels::view_volumes::{ViewVolumeParams, ViewVolumes};
-use s2smvs_runtime::{Gpu, PagedTensor, Schedule, StageTiming, Tensor};
+use s2smvs_runtime::{stage_totals, Gpu, GpuError, Schedule, Tensor};
 use serde::Serialize;
-use std::ops::Range;
 
 /// Stride of the matching-feature grid (MODEL.md §3).
 pub const FEATURE_STRIDE: u32 = 4;
@@ -222,34 +220,12 @@ pub struct CellMaps {
 pub struct Classical {
     rays: RayMap,
     features: NccFeatures,
-    frustum: FrustumBounds,
-    cost: MultiViewCost,
-    sampling: ViewVolumes,
+    volume: CostVolume,
     depth: ClassicalDepth,
 }
 
-/// Views per chunk so that a per-view tensor of `bytes_per_view` fits one binding.
-fn view_chunks(
-    gpu: &Gpu,
-    name: &str,
-    views: u32,
-    bytes_per_view: u64,
-) -> Result<Vec<Range<u32>>, EngineError> {
-    let per_chunk = gpu.items_per_binding(bytes_per_view).min(views as usize) as u32;
-    if per_chunk == 0 {
-        return Err(s2smvs_runtime::GpuError::TensorTooLarge {
-            name: name.to_string(),
-            bytes: bytes_per_view,
-            limit: gpu.report.max_storage_binding,
-        }
-        .into());
-    }
-    Ok((0..views).step_by(per_chunk as usize).map(|s| s..(s + per_chunk).min(views)).collect())
-}
-
-fn depths_of(range: &DepthRange, count: usize) -> Vec<f32> {
-    range.hypotheses(count).iter().map(|d| *d as f32).collect()
-}
+/// The classical schedule's names for the global volume's two submissions.
+const GLOBAL_STAGES: GlobalStages = GlobalStages { frustum: "frustum bounds", costs: "global cost volume" };
 
 struct Pipeline<'g> {
     schedule: Schedule<'g>,
@@ -269,9 +245,7 @@ impl Classical {
         Ok(Classical {
             rays: RayMap::new(gpu)?,
             features: NccFeatures::new(gpu)?,
-            frustum: FrustumBounds::new(gpu)?,
-            cost: MultiViewCost::new(gpu)?,
-            sampling: ViewVolumes::new(gpu)?,
+            volume: CostVolume::new(gpu)?,
             depth: ClassicalDepth::new(gpu)?,
         })
     }
@@ -315,7 +289,7 @@ impl Classical {
         gpu.reset_peak_memory();
         let mut run = self.prepare(gpu, views, settings.timed)?;
         let cells = self.first_stage(&mut run, &range, settings, source)?;
-        run.report.stages = stage_list(&run.schedule.stages);
+        run.report.stages = stage_totals(&run.schedule.stages);
         run.report.peak_memory = gpu.memory().peak;
         Ok((cells, run.report))
     }
@@ -338,7 +312,7 @@ impl Classical {
         let view_features = 64 * 4 * cells;
         let limit = gpu.report.max_storage_binding.min(gpu.report.max_buffer_size);
         let too_large = |name: &str, bytes: u64, limit: u64| {
-            Err(s2smvs_runtime::GpuError::TensorTooLarge { name: name.to_string(), bytes, limit }.into())
+            Err(GpuError::TensorTooLarge { name: name.to_string(), bytes, limit }.into())
         };
         for (name, bytes) in [
             ("points", 12 * pixels),
@@ -363,28 +337,23 @@ impl Classical {
         let mut schedule = Schedule::new(gpu, timed);
         let cameras = upload_cameras(gpu, views.cameras)?;
         let p = NccParams::new(w, h, v, FEATURE_STRIDE);
-        let bytes_per_view = p.feature_bytes() / v as u64;
-        let pages = feature_pages(gpu, &p)?;
+        let pages = FeaturePages::new(gpu, "features", v, p.feature_width, p.feature_height)?;
         let grey = gpu.zeros("grey images", 4 * (v * w * h) as u64)?;
         let plane = 3 * (w * h) as usize;
-        let mut tensors = Vec::with_capacity(pages.len());
-        for (i, page) in pages.iter().enumerate() {
+        for (page, features) in pages.views.iter().zip(&pages.tensors) {
             let images =
                 gpu.upload("images", &views.images[page.start as usize * plane..page.end as usize * plane])?;
-            let features = gpu.zeros(&format!("features[page {i}]"), bytes_per_view * page.len() as u64)?;
             let page_params = NccParams {
                 grey_offset: page.start * w * h,
                 ..NccParams::new(w, h, page.len() as u32, FEATURE_STRIDE)
             };
-            schedule.stage("ncc features", |pass| {
-                self.features.encode(gpu, pass, &page_params, &images, &features);
+            stage(&mut schedule, "ncc features", |pass| {
+                self.features.encode(gpu, pass, &page_params, &images, features);
                 self.features.grey(gpu, pass, &page_params, &images, &grey);
                 Ok(())
             })?;
-            tensors.push(features);
         }
-        let pages = PagedTensor { pages: tensors, items_per_page: pages[0].len() };
-        let features = GpuFeatures::paged(pages, v, p.feature_width, p.feature_height).for_adapter(gpu)?;
+        let features = pages.into_features(gpu)?;
         let report = ClassicalReport { grids: vec![], ranges: vec![], stages: vec![], peak_memory: 0 };
         Ok(Pipeline {
             schedule,
@@ -410,7 +379,7 @@ impl Classical {
         let gpu = run.schedule.gpu();
         let t = settings.hypotheses as u32;
         let grid = CellGrid::strided(run.width, run.height, FEATURE_STRIDE);
-        let depths = gpu.upload("depths", &depths_of(range, settings.hypotheses))?;
+        let depths = CostVolume::depths(gpu, range, t)?;
         let global = match source {
             VolumeSource::Global => Some(self.global_volume(run, range, &depths, t)?),
             VolumeSource::SequenceToOne => None,
@@ -419,7 +388,7 @@ impl Classical {
         let depth = gpu.zeros("cell depth", 4 * cell_count)?;
         let confidence = gpu.zeros("cell confidence", 4 * cell_count)?;
         let per_view = 4 * t as u64 * grid.cells() as u64;
-        let chunks = view_chunks(gpu, "per-view volumes", run.views, per_view)?;
+        let chunks = gpu.chunks("per-view volumes", run.views, per_view)?;
         let volumes = gpu.zeros("per-view volumes", per_view * chunks[0].len() as u64)?;
         let wta = ClassicalParams::new(
             run.views,
@@ -431,15 +400,24 @@ impl Classical {
         );
         for chunk in chunks {
             let n = chunk.len() as u32;
+            let cells = (grid.width, grid.height);
             match &global {
-                Some((grid_3d, global_costs)) => run.schedule.stage("view volumes", |pass| {
-                    let p = ViewVolumeParams::new(grid_3d, chunk.start, n, grid.width, grid.height, t);
-                    self.sampling.encode(gpu, pass, &p, &run.cameras, &depths, global_costs, &volumes);
+                Some(global) => stage(&mut run.schedule, "view volumes", |pass| {
+                    let views = chunk.clone();
+                    self.volume.view_volumes(
+                        gpu,
+                        pass,
+                        global,
+                        &run.cameras,
+                        &depths,
+                        views,
+                        cells,
+                        &volumes,
+                    );
                     Ok(())
                 })?,
-                None => run.schedule.stage("sequence-to-one volumes", |pass| {
-                    let cells = (grid.width, grid.height);
-                    self.cost.sequence_to_one(
+                None => stage(&mut run.schedule, "sequence-to-one volumes", |pass| {
+                    self.volume.cost.sequence_to_one(
                         gpu,
                         pass,
                         chunk.clone(),
@@ -453,7 +431,7 @@ impl Classical {
                     Ok(())
                 })?,
             }
-            run.schedule.stage("winner take all", |pass| {
+            stage(&mut run.schedule, "winner take all", |pass| {
                 let p = wta.for_views(chunk.start, n);
                 self.depth.winner_take_all(gpu, pass, &p, &volumes, &volumes, &depth, &confidence);
                 Ok(())
@@ -462,40 +440,28 @@ impl Classical {
         Ok(CellMaps { grid, depth, confidence })
     }
 
-    /// The frustum box (a GPU reduction read back: the grid's size depends on it) and
-    /// the global cost volume over it.
+    /// The global cost volume over `range` (MODEL.md §3), recorded in the report.
     fn global_volume(
         &self,
         run: &mut Pipeline<'_>,
         range: &DepthRange,
         depths: &Tensor,
         t: u32,
-    ) -> Result<(GlobalGrid, Tensor), EngineError> {
-        let gpu = run.schedule.gpu();
-        let bounds = FrustumBounds::accumulator(gpu)?;
-        let p = FrustumParams {
-            views: run.views,
-            feature_width: run.features.width,
-            feature_height: run.features.height,
-            hypotheses: t,
-            z_floor: (Z_FLOOR_FRACTION * range.min) as f32,
-            uv_clamp: UV_CLAMP as f32,
-            _pad: [0; 2],
-        };
-        run.schedule.stage("frustum bounds", |pass| {
-            self.frustum.encode(gpu, pass, &p, &run.cameras, depths, &bounds);
-            Ok(())
-        })?;
-        let frustum = FrustumBounds::decode(&gpu.read::<u32>(&bounds)?)?;
-        let grid = GlobalGrid::new(frustum, &run.view0, t as usize);
-        let costs = gpu.zeros("global cost volume", 4 * grid.cell_count() as u64)?;
-        run.schedule.stage("global cost volume", |pass| {
-            self.cost.global(gpu, pass, &grid, &run.features, &run.cameras, &costs);
-            Ok(())
-        })?;
-        run.report.grids.push(grid.cells);
+    ) -> Result<GlobalVolume, EngineError> {
+        let (features, cameras) = (&run.features, &run.cameras);
+        let global = self.volume.global(
+            &mut run.schedule,
+            GLOBAL_STAGES,
+            features,
+            cameras,
+            &run.view0,
+            range,
+            depths,
+            t,
+        )?;
+        run.report.grids.push(global.grid.cells);
         run.report.ranges.push((range.min, range.max));
-        Ok((grid, costs))
+        Ok(global)
     }
 
     /// Stage 3: sweep every view on a finer grid around the current depth.
@@ -527,7 +493,7 @@ impl Classical {
             0 => None,
             _ => Some(gpu.zeros("median prior", cells.depth.bytes)?),
         };
-        run.schedule.stage("sweep prior", |pass| {
+        stage(&mut run.schedule, "sweep prior", |pass| {
             if let Some(filtered) = &filtered {
                 self.depth.median_filter(gpu, pass, &median, &cells.depth, filtered);
             }
@@ -539,7 +505,7 @@ impl Classical {
         let depth = gpu.zeros("sweep depth", 4 * count)?;
         let confidence = gpu.zeros("sweep confidence", 4 * count)?;
         let per_view = 4 * t as u64 * fine.cells() as u64;
-        let chunks = view_chunks(gpu, "sweep volumes", run.views, per_view)?;
+        let chunks = gpu.chunks("sweep volumes", run.views, per_view)?;
         let volumes = gpu.zeros("sweep volumes", per_view * chunks[0].len() as u64)?;
         let wta = ClassicalParams {
             sweep_step: step,
@@ -555,9 +521,9 @@ impl Classical {
         };
         for chunk in chunks {
             let n = chunk.len() as u32;
-            run.schedule.stage("sweep volumes", |pass| {
+            stage(&mut run.schedule, "sweep volumes", |pass| {
                 let cells = (fine.width, fine.height);
-                self.cost.refine(
+                self.volume.cost.refine(
                     gpu,
                     pass,
                     chunk.clone(),
@@ -572,7 +538,7 @@ impl Classical {
                 );
                 Ok(())
             })?;
-            run.schedule.stage("winner take all", |pass| {
+            stage(&mut run.schedule, "winner take all", |pass| {
                 self.depth.winner_take_all(
                     gpu,
                     pass,
@@ -611,7 +577,7 @@ impl Classical {
         };
         let mut depth = gpu.zeros("depth", 4 * pixels)?;
         let confidence = gpu.zeros("confidence", 4 * pixels)?;
-        run.schedule.stage("upsample", |pass| {
+        stage(&mut run.schedule, "upsample", |pass| {
             self.depth.upsample(gpu, pass, &p, &cells.depth, &cells.confidence, &depth, &confidence);
             Ok(())
         })?;
@@ -623,7 +589,7 @@ impl Classical {
                 max_relative_depth: c.max_relative_depth,
                 _pad: 0,
             };
-            run.schedule.stage("consistency filter", |pass| {
+            stage(&mut run.schedule, "consistency filter", |pass| {
                 self.depth.consistency_filter(gpu, pass, &p, &params, &run.cameras, &depth, &filtered);
                 Ok(())
             })?;
@@ -632,12 +598,12 @@ impl Classical {
         let points = gpu.zeros("points", 12 * pixels)?;
         let rays =
             RayMapParams { width: run.width, height: run.height, views: run.views, inverse_scale: 1.0 };
-        run.schedule.stage("point maps", |pass| {
+        stage(&mut run.schedule, "point maps", |pass| {
             self.rays.points(gpu, pass, &rays, &run.cameras, &depth, &points);
             Ok(())
         })?;
         gpu.wait()?;
-        run.report.stages = stage_list(&run.schedule.stages);
+        run.report.stages = stage_totals(&run.schedule.stages);
         run.report.peak_memory = gpu.memory().peak;
         Ok(DepthMaps {
             views: run.views,
@@ -649,32 +615,6 @@ impl Classical {
             report: run.report,
         })
     }
-}
-
-/// Views per feature page: as many as fit one binding, in at most `FEATURE_PAGES` pages.
-fn feature_pages(gpu: &Gpu, p: &NccParams) -> Result<Vec<Range<u32>>, EngineError> {
-    let pages = view_chunks(gpu, "features", p.views, p.feature_bytes() / p.views as u64)?;
-    if pages.len() > FEATURE_PAGES {
-        return Err(s2smvs_runtime::GpuError::TensorTooLarge {
-            name: "features".into(),
-            bytes: p.feature_bytes(),
-            limit: gpu.report.max_storage_binding * FEATURE_PAGES as u64,
-        }
-        .into());
-    }
-    Ok(pages)
-}
-
-/// Wall time per stage name, summed over chunks, in order of first appearance.
-fn stage_list(stages: &[StageTiming]) -> Vec<(String, f64)> {
-    let mut out: Vec<(String, f64)> = Vec::new();
-    for s in stages {
-        match out.iter_mut().find(|(name, _)| *name == s.name) {
-            Some((_, t)) => *t += s.seconds,
-            None => out.push((s.name.clone(), s.seconds)),
-        }
-    }
-    out
 }
 
 /// Share of valid depths that the refined range must hold, and how far it is widened

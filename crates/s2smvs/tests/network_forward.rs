@@ -10,7 +10,7 @@
 //! GELU MLP that stays below 1e-5, and 1e-4 leaves room for the exp of the outputs and
 //! the transcendental approximations on the GPU (erf, exp).
 
-use s2smvs::network::{chunks, stage_totals, Maps, NetworkGpu, Step, Tokens};
+use s2smvs::network::{stage_totals, Attend, Context, Maps, NetworkGpu, Step, Tokens};
 use s2smvs::Gpu;
 use s2smvs_geometry::{rebase_to_first_view, Camera, DepthRange};
 use s2smvs_network::{init_weights, Config, Model, Tensor as HostTensor};
@@ -258,11 +258,13 @@ fn frame_block_qkv_norm_and_rope_match_the_reference() {
     }
     let gx = Tokens::upload(&f.gpu, "cost tokens", x).unwrap();
     let mut s = Schedule::new(&f.gpu, false);
-    let k = &f.net.kernels;
+    let kernels = &f.net.kernels;
     let got = s
         .stage("qkv", |pass| {
-            let h = f.net.trunk.frame.norm1.forward(&f.gpu, k, pass, &gx).unwrap();
-            Ok(f.net.trunk.frame.attn.qkv_normed(&f.gpu, k, pass, &h, Some((4, 6))).unwrap())
+            let cx = &mut Context { gpu: &f.gpu, kernels, pass };
+            let h = f.net.trunk.frame.norm1.forward(cx, &gx).unwrap();
+            let rope = Attend::WithinViewsRope { grid: (4, 6) };
+            Ok::<_, GpuError>(f.net.trunk.frame.attn.qkv_normed(cx, &h, rope).unwrap())
         })
         .unwrap();
     for (part, (name, t)) in ["q", "k", "v"].iter().zip(&got).enumerate() {
@@ -285,10 +287,10 @@ fn block_mlp_residual_matches_the_reference() {
         x.data.iter().enumerate().map(|(i, v)| v + b.ls2.gamma.data[i % 64] * m.data[i]).collect();
     let gx = Tokens::upload(&f.gpu, "cost tokens", x).unwrap();
     let mut s = Schedule::new(&f.gpu, false);
-    let k = &f.net.kernels;
+    let kernels = &f.net.kernels;
     s.stage("mlp", |pass| {
-        f.net.trunk.global.mlp_residual(&f.gpu, k, pass, &gx).unwrap();
-        Ok(())
+        f.net.trunk.global.mlp_residual(&mut Context { gpu: &f.gpu, kernels, pass }, &gx).unwrap();
+        Ok::<_, GpuError>(())
     })
     .unwrap();
     let got: Vec<f32> = f.gpu.read(&gx.tensor).unwrap();
@@ -392,10 +394,10 @@ fn token_stages_in_chunks_of_rows_match_the_reference() {
 fn chunks_cover_the_items_within_the_limit_or_refuse_by_name() {
     let gpu = &fixture().gpu;
     let limit = gpu.binding_limit();
-    let ranges = chunks(gpu, "rows", 10, limit / 3).unwrap();
+    let ranges = gpu.chunks("rows", 10, limit / 3).unwrap();
     assert_eq!(ranges, vec![0..3, 3..6, 6..9, 9..10]);
-    assert_eq!(chunks(gpu, "rows", 2, limit / 3).unwrap(), vec![0..2]);
-    match chunks(gpu, "one huge row", 10, limit + 4) {
+    assert_eq!(gpu.chunks("rows", 2, limit / 3).unwrap(), vec![0..2]);
+    match gpu.chunks("one huge row", 10, limit + 4) {
         Err(GpuError::TensorTooLarge { name, .. }) => assert_eq!(name, "one huge row"),
         other => panic!("expected a refusal by name, got {other:?}"),
     }

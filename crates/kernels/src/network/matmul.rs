@@ -138,14 +138,14 @@ pub fn seconds_per_run(
     let mut schedule = s2smvs_runtime::Schedule::new(gpu, true);
     schedule.stage("warm-up", |pass| {
         warm_up(pass);
-        Ok(())
+        Ok::<_, GpuError>(())
     })?;
     let start = std::time::Instant::now();
     schedule.stage("timed", |pass| {
         for _ in 0..repeats {
             encode(pass);
         }
-        Ok(())
+        Ok::<_, GpuError>(())
     })?;
     Ok(start.elapsed().as_secs_f64() / repeats.max(1) as f64)
 }
