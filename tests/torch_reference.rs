@@ -34,7 +34,7 @@
 //! features differ by the matcher's f32 rounding, 1e-5).
 
 use s2smvs_geometry::scene_scale;
-use s2smvs_network::Tensor;
+use s2smvs_network::HostTensor;
 use s2smvs_reference::cost_volume::{global_cost_volume, view_volumes, GlobalVolume, Sample};
 use s2smvs_reference::features::FeatureMaps;
 use s2smvs_reference::network::{
@@ -49,7 +49,7 @@ use s2smvs_tests::torch_fixture::{
 use safetensors::Dtype;
 
 /// Channel-first `[V, C, h, w]` features as the reference's pixel-major maps.
-fn feature_maps(t: &Tensor) -> FeatureMaps {
+fn feature_maps(t: &HostTensor) -> FeatureMaps {
     let [views, c, h, w] = t.dims();
     let mut data = Vec::with_capacity(t.numel());
     for v in 0..views {
@@ -179,7 +179,7 @@ fn reference_matches_pytorch_stage_by_stage() {
     compare("encoder_tokens", &enc.data, f.tensor("output.encoder_tokens"), NET, None);
 
     // §5.2-5.3 ray and cost merges from PyTorch's encoder tokens, ray map and volumes.
-    let ray_in = Tensor::new([cams.len(), 6, h, w], f.tensor("output.ray_map").data.clone());
+    let ray_in = HostTensor::new([cams.len(), 6, h, w], f.tensor("output.ray_map").data.clone());
     let x = merge(&model.ray_merge, f.tensor("output.encoder_tokens"), &embed(&ray_in, &model.ray_embed));
     let merged = merge(&model.cost_merge, &x, &embed(f.tensor("output.view_volumes"), &model.cost_embed));
     compare("merged_tokens (isolated)", &merged.data, f.tensor("output.merged_tokens"), NET, None);
@@ -193,7 +193,7 @@ fn reference_matches_pytorch_stage_by_stage() {
     }
 
     // §5.5 head from PyTorch's trunk steps.
-    let torch_steps: Vec<Tensor> =
+    let torch_steps: Vec<HostTensor> =
         (1..=cfg.steps).map(|k| f.tensor(&format!("output.trunk_step{k}")).clone()).collect();
     let head = dpt_head(&model.head, &torch_steps, grid, h, w);
     compare("head_raw (isolated)", &head.data, f.tensor("output.head_raw"), NET, None);

@@ -13,7 +13,7 @@
 
 use glam::{DMat3, DVec3};
 use s2smvs_geometry::{rebase_to_first_view, Camera, DepthRange, Intrinsics};
-use s2smvs_network::{Config, Model, Tensor, Weights};
+use s2smvs_network::{Config, HostTensor, Model, Weights};
 use safetensors::{Dtype, SafeTensors};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -49,7 +49,7 @@ pub fn tensor_dtypes(name: &str) -> BTreeMap<String, (Dtype, Vec<usize>)> {
 
 /// The F32 tensors of an `_io` file.
 pub struct TorchData {
-    tensors: BTreeMap<String, Tensor>,
+    tensors: BTreeMap<String, HostTensor>,
 }
 
 impl TorchData {
@@ -63,14 +63,14 @@ impl TorchData {
                 assert_eq!(v.dtype(), Dtype::F32, "{name}: `{n}`");
                 let data =
                     v.data().chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect();
-                (n, Tensor::new(v.shape().to_vec(), data))
+                (n, HostTensor::new(v.shape().to_vec(), data))
             })
             .collect();
         TorchData { tensors }
     }
 
     /// A tensor by name (`input.images`, `output.depth`, ...).
-    pub fn tensor(&self, name: &str) -> &Tensor {
+    pub fn tensor(&self, name: &str) -> &HostTensor {
         self.tensors.get(name).unwrap_or_else(|| panic!("fixture lacks `{name}`"))
     }
 }
@@ -89,7 +89,7 @@ pub fn open_model(name: &str) -> Model {
 /// The fixture's views, rebased on view 0 as every consumer of MODEL.md sees them.
 pub struct TorchScene {
     /// `[V, 3, H, W]` in [0, 1].
-    pub images: Tensor,
+    pub images: HostTensor,
     pub cameras: Vec<Camera>,
     /// §1, from the rebased cameras.
     pub range: DepthRange,
@@ -103,7 +103,7 @@ pub fn scene(data: &TorchData) -> TorchScene {
     let (k, r, t) = (data.tensor("input.K"), data.tensor("input.R"), data.tensor("input.t"));
     let cams: Vec<Camera> = (0..views)
         .map(|v| {
-            let m = |a: &Tensor, i: usize, j: usize| a.data[v * 9 + i * 3 + j] as f64;
+            let m = |a: &HostTensor, i: usize, j: usize| a.data[v * 9 + i * 3 + j] as f64;
             Camera {
                 intrinsics: Intrinsics { fx: m(k, 0, 0), fy: m(k, 1, 1), cx: m(k, 0, 2), cy: m(k, 1, 2) },
                 // row-major [3, 3] → glam's column-major
@@ -134,7 +134,7 @@ pub fn scene(data: &TorchData) -> TorchScene {
 
 /// Max |got − want| over `want`'s elements (those `mask` keeps, if given), and that error
 /// relative to the tensor's scale max(max |want|, 1); panics when it exceeds `rel`.
-pub fn compare(stage: &str, got: &[f32], want: &Tensor, rel: f64, mask: Option<&[bool]>) -> f64 {
+pub fn compare(stage: &str, got: &[f32], want: &HostTensor, rel: f64, mask: Option<&[bool]>) -> f64 {
     assert_eq!(got.len(), want.numel(), "{stage}: {} values, fixture has {:?}", got.len(), want.shape);
     let scale = want.data.iter().fold(1.0f64, |m, v| m.max(v.abs() as f64));
     let (mut worst, mut at, mut compared) = (0.0f64, 0usize, 0usize);
@@ -166,7 +166,7 @@ pub fn compare(stage: &str, got: &[f32], want: &Tensor, rel: f64, mask: Option<&
 }
 
 /// `got / want` compared with 1: for Σ = 1 + e^u, whose scale spans orders of magnitude.
-pub fn compare_ratio(stage: &str, got: &[f32], want: &Tensor, rel: f64) -> f64 {
+pub fn compare_ratio(stage: &str, got: &[f32], want: &HostTensor, rel: f64) -> f64 {
     let ratio: Vec<f32> = got.iter().zip(&want.data).map(|(g, w)| g / w).collect();
-    compare(stage, &ratio, &Tensor::new(want.shape.clone(), vec![1.0; want.numel()]), rel, None)
+    compare(stage, &ratio, &HostTensor::new(want.shape.clone(), vec![1.0; want.numel()]), rel, None)
 }

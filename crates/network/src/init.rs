@@ -2,8 +2,8 @@
 //! so that activations stay O(1) through every layer and no channel is a copy of another.
 
 use crate::config::Config;
-use crate::names::expected_tensors;
-use crate::Tensor;
+use crate::model::{recorded_tensors, Init};
+use crate::HostTensor;
 
 /// splitmix64 (Steele, Lea, Flood 2014): a tiny, well-mixed 64-bit generator.
 #[derive(Debug, Clone)]
@@ -43,54 +43,27 @@ fn fnv1a(name: &str) -> u64 {
     name.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3))
 }
 
-/// How one tensor is drawn: `value = mean + std · N(0, 1)`, or `exp(std · N)` for
-/// BatchNorm variances.
-fn distribution(name: &str, shape: &[usize]) -> (f64, f64, bool) {
-    let leaf = name.rsplit('.').next().unwrap_or(name);
-    let module = name.rsplit('.').nth(1).unwrap_or("");
-    let is_bn = module.starts_with("bn");
-    let is_norm = module.contains("norm");
-    match leaf {
-        "running_var" => (0.0, 0.3, true),
-        "running_mean" => (0.0, 0.1, false),
-        "gamma" => (0.1, 0.02, false),
-        "cls_token" | "pos_embed" => (0.0, 0.1, false),
-        "weight" if is_bn => (1.0, 0.1, false),
-        "weight" if is_norm && shape.len() == 1 => (1.0, 0.05, false),
-        "bias" if is_bn => (0.0, 0.05, false),
-        "bias" => (0.0, 0.02, false),
-        "weight" => {
-            // ConvTranspose (kernel = stride): every output pixel sees one input pixel
-            // of each input channel, so its fan-in is the input channels, shape[0].
-            let fan_in =
-                if name.starts_with("head.resize_layers.0.") || name.starts_with("head.resize_layers.1.") {
-                    shape[0]
-                } else {
-                    shape[1..].iter().product()
-                };
-            (0.0, 1.0 / (fan_in as f64).sqrt(), false)
-        }
-        _ => (0.0, 0.02, false),
-    }
-}
-
-/// Deterministic random weights for `config`: exactly [`expected_tensors`], in that
-/// order. Linear and conv weights are N(0, 1/fan_in), LayerScale gammas 0.1 ± 0.02,
-/// norm weights 1 ± 0.05, biases N(0, 0.02²), BatchNorm variances log-normal around 1.
-pub fn init_weights(config: &Config, seed: u64) -> Vec<(String, Tensor)> {
-    expected_tensors(config)
+/// Deterministic random weights for `config`: exactly the tensors of
+/// [`crate::expected_tensors`], in that order, each drawn from the initialisation its
+/// module's constructor gives it ([`Init`]). Linear and conv weights are N(0, 1/fan_in),
+/// LayerScale gammas 0.1 ± 0.02, norm weights 1 ± 0.05, biases N(0, 0.02²), BatchNorm
+/// variances log-normal around 1.
+pub fn init_weights(config: &Config, seed: u64) -> Vec<(String, HostTensor)> {
+    recorded_tensors(config)
         .into_iter()
-        .map(|(name, shape)| {
+        .map(|(name, shape, init)| {
             let mut rng = SplitMix64::new(seed ^ fnv1a(&name));
-            let (mean, std, log_normal) = distribution(&name, &shape);
             let n = shape.iter().product();
             let data = (0..n)
                 .map(|_| {
                     let z = rng.normal();
-                    (if log_normal { (std * z).exp() } else { mean + std * z }) as f32
+                    (match init {
+                        Init::Normal { mean, std } => mean + std * z,
+                        Init::LogNormal { std } => (std * z).exp(),
+                    }) as f32
                 })
                 .collect();
-            (name, Tensor::new(shape, data))
+            (name, HostTensor::new(shape, data))
         })
         .collect()
 }

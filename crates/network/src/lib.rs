@@ -17,10 +17,11 @@ pub use config::{Config, ConfigError, CONFIG_KEYS, MAX_DEPTH, MAX_JSON_BYTES, MA
 pub use header::{MAX_HEADER_BYTES, MAX_RANK};
 pub use init::{init_weights, SplitMix64};
 pub use model::{
-    Attention, BasicBlock, Block, Conv2d, ConvTranspose2d, DptHead, Encoder, FeatureFusionBlock, LayerNorm,
-    LayerScale, Linear, Matcher, Mlp, Model, ResidualConvUnit, Resize, Trunk, VarBuilder,
+    expected_tensors, Attention, BasicBlock, Block, Conv2d, ConvTranspose2d, DptHead, Encoder,
+    FeatureFusionBlock, Init, LayerNorm, LayerScale, Linear, Matcher, Mlp, Model, ResidualConvUnit, Resize,
+    Trunk, VarBuilder,
 };
-pub use names::{canonical_name, expected_tensors, is_ignored, DA2_ENCODER_PREFIX, ENCODER_PREFIX};
+pub use names::{canonical_name, is_ignored, DA2_ENCODER_PREFIX, ENCODER_PREFIX};
 pub use weights::{bf16_to_f32, f16_to_f32, save_safetensors, Weights, WeightsError, WeightsErrorKind};
 pub use work::stage_multiply_adds;
 
@@ -52,25 +53,26 @@ pub const ROPE_OFFSET: usize = 1;
 /// DINOv2's `interpolate_offset`, added to the patch-grid size before dividing by `P`.
 pub const POS_EMBED_OFFSET: f64 = 0.1;
 
-/// A dense row-major f32 tensor with its PyTorch shape.
+/// A dense row-major f32 tensor with its PyTorch shape, on the host (the runtime's
+/// `Tensor` is a GPU buffer).
 #[derive(Debug, Clone, PartialEq)]
-pub struct Tensor {
+pub struct HostTensor {
     pub shape: Vec<usize>,
     pub data: Vec<f32>,
 }
 
-impl Tensor {
+impl HostTensor {
     /// Panics when `data` does not hold `shape`'s element count.
-    pub fn new(shape: impl Into<Vec<usize>>, data: Vec<f32>) -> Tensor {
+    pub fn new(shape: impl Into<Vec<usize>>, data: Vec<f32>) -> HostTensor {
         let shape = shape.into();
         assert_eq!(shape.iter().product::<usize>(), data.len(), "data does not fit shape {shape:?}");
-        Tensor { shape, data }
+        HostTensor { shape, data }
     }
 
-    pub fn zeros(shape: impl Into<Vec<usize>>) -> Tensor {
+    pub fn zeros(shape: impl Into<Vec<usize>>) -> HostTensor {
         let shape = shape.into();
         let n = shape.iter().product();
-        Tensor { shape, data: vec![0.0; n] }
+        HostTensor { shape, data: vec![0.0; n] }
     }
 
     pub fn numel(&self) -> usize {
@@ -78,8 +80,8 @@ impl Tensor {
     }
 
     /// The same data under another shape with the same element count.
-    pub fn reshape(self, shape: impl Into<Vec<usize>>) -> Tensor {
-        Tensor::new(shape, self.data)
+    pub fn reshape(self, shape: impl Into<Vec<usize>>) -> HostTensor {
+        HostTensor::new(shape, self.data)
     }
 
     /// The shape as a fixed-size array; panics when the rank differs.

@@ -1,52 +1,65 @@
 //! The network's modules, candle style: each struct's constructor fetches its own
-//! weights by name from a [`VarBuilder`] whose prefix is the module's path. The forward
-//! passes live elsewhere (the CPU reference in `s2smvs-reference`, the GPU runtime); the
-//! structs only hold validated f32 weights in PyTorch layout.
+//! weights by name from a [`VarBuilder`] whose prefix is the module's path, and keeps
+//! that path as its `name` (the GPU runtime labels its buffers with it). These
+//! constructors are the one place the weight names are written: the builder's backend
+//! decides what they get, as candle-nn's `VarBuilder` backends do. [`Model::new`] builds
+//! from a validated weights file; a recording backend notes every tensor's name, shape
+//! and initialisation and hands out shapes without values, which gives the exact tensor
+//! list a config implies ([`expected_tensors`]) and its random initialisation
+//! ([`crate::init_weights`]). The forward passes live elsewhere (the CPU reference in
+//! `s2smvs-reference`, the GPU runtime); the structs only hold validated f32 weights in
+//! PyTorch layout.
 
 use crate::config::Config;
 use crate::weights::{Weights, WeightsError, WeightsErrorKind};
-use crate::{Tensor, BN_EPS, HEAD_LN_EPS, HEAD_OUT_CHANNELS, HEAD_SHUFFLE, LN_EPS, MATCHER_CHANNELS};
+use crate::{HostTensor, BN_EPS, HEAD_LN_EPS, HEAD_OUT_CHANNELS, HEAD_SHUFFLE, LN_EPS, MATCHER_CHANNELS};
 use std::cell::RefCell;
 use std::collections::BTreeMap;
 
-/// Hands out the tensors of a validated [`Weights`] by dotted name under a prefix.
-/// Each tensor is moved out on first use (no copy of a 100M-parameter model); fetching
-/// one twice is an error.
-pub struct VarBuilder<'a> {
-    tensors: &'a RefCell<BTreeMap<String, Tensor>>,
-    prefix: String,
-    source: &'a str,
+/// How a tensor is drawn for random weights (candle-nn's `Init`): not a trained model,
+/// but scaled so that activations stay O(1) through every layer.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Init {
+    /// `mean + std · N(0, 1)`.
+    Normal { mean: f64, std: f64 },
+    /// `exp(std · N(0, 1))`: positive and around 1 (BatchNorm variances).
+    LogNormal { std: f64 },
 }
 
-impl<'a> VarBuilder<'a> {
-    /// A root builder over `tensors`; `source` names the file in errors.
-    pub fn new(tensors: &'a RefCell<BTreeMap<String, Tensor>>, source: &'a str) -> Self {
-        VarBuilder { tensors, prefix: String::new(), source }
+impl Init {
+    /// N(0, 1/fan_in): Linear and convolution weights.
+    pub fn fan_in(fan_in: usize) -> Init {
+        Init::Normal { mean: 0.0, std: 1.0 / (fan_in as f64).sqrt() }
     }
 
-    /// The builder one level down: `vb.pp("blocks").pp(3)` fetches `blocks.3.*`.
-    pub fn pp(&self, name: impl std::fmt::Display) -> VarBuilder<'a> {
-        let prefix =
-            if self.prefix.is_empty() { name.to_string() } else { format!("{}.{name}", self.prefix) };
-        VarBuilder { tensors: self.tensors, prefix, source: self.source }
-    }
+    /// Biases: N(0, 0.02²).
+    pub const BIAS: Init = Init::Normal { mean: 0.0, std: 0.02 };
+}
 
-    pub fn prefix(&self) -> &str {
-        &self.prefix
-    }
+/// Where a [`VarBuilder`]'s tensors come from (candle-nn's `SimpleBackend`).
+trait Backend {
+    /// Tensor `name` of `shape`; `init` says how random weights would draw it.
+    fn get(&self, name: &str, shape: &[usize], init: Init) -> Result<HostTensor, WeightsError>;
+}
 
-    /// Takes tensor `prefix.name`, checking its shape.
-    pub fn get(&self, shape: &[usize], name: &str) -> Result<Tensor, WeightsError> {
-        let full = self.pp(name).prefix;
-        let fail = |kind| WeightsError { file: self.source.to_string(), kind };
+/// The tensors of a validated [`Weights`], each moved out on first use (no copy of a
+/// 100M-parameter model); fetching one twice is an error.
+struct Loaded {
+    tensors: RefCell<BTreeMap<String, HostTensor>>,
+    source: String,
+}
+
+impl Backend for Loaded {
+    fn get(&self, name: &str, shape: &[usize], _init: Init) -> Result<HostTensor, WeightsError> {
+        let fail = |kind| WeightsError { file: self.source.clone(), kind };
         let t = self
             .tensors
             .borrow_mut()
-            .remove(&full)
-            .ok_or_else(|| fail(WeightsErrorKind::MissingTensor { name: full.clone() }))?;
+            .remove(name)
+            .ok_or_else(|| fail(WeightsErrorKind::MissingTensor { name: name.to_string() }))?;
         if t.shape != shape {
             return Err(fail(WeightsErrorKind::Shape {
-                name: full,
+                name: name.to_string(),
                 expected: shape.to_vec(),
                 found: t.shape,
             }));
@@ -55,18 +68,85 @@ impl<'a> VarBuilder<'a> {
     }
 }
 
+/// Every tensor the constructors ask for, in the order they ask, with its shape and
+/// initialisation. Each is handed out as its shape without values (an empty `data`):
+/// nothing is allocated for the weights, however large the config, and the one
+/// constructor that computes with values (the BatchNorm fold) computes nothing.
+#[derive(Default)]
+struct Recorder {
+    asked: RefCell<Vec<(String, Vec<usize>, Init)>>,
+}
+
+impl Backend for Recorder {
+    fn get(&self, name: &str, shape: &[usize], init: Init) -> Result<HostTensor, WeightsError> {
+        self.asked.borrow_mut().push((name.to_string(), shape.to_vec(), init));
+        Ok(HostTensor { shape: shape.to_vec(), data: Vec::new() })
+    }
+}
+
+/// Hands out tensors by dotted name under a prefix, from its backend.
+pub struct VarBuilder<'a> {
+    backend: &'a dyn Backend,
+    prefix: String,
+}
+
+impl<'a> VarBuilder<'a> {
+    fn root(backend: &'a dyn Backend) -> Self {
+        VarBuilder { backend, prefix: String::new() }
+    }
+
+    /// The builder one level down: `vb.pp("blocks").pp(3)` fetches `blocks.3.*`.
+    pub fn pp(&self, name: impl std::fmt::Display) -> VarBuilder<'a> {
+        let prefix =
+            if self.prefix.is_empty() { name.to_string() } else { format!("{}.{name}", self.prefix) };
+        VarBuilder { backend: self.backend, prefix }
+    }
+
+    /// The module path this builder fetches under.
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+
+    /// Tensor `prefix.name` of `shape`, drawn from `init` where the weights are random.
+    pub fn get(&self, shape: &[usize], name: &str, init: Init) -> Result<HostTensor, WeightsError> {
+        self.backend.get(&self.pp(name).prefix, shape, init)
+    }
+}
+
+/// Every tensor the network needs for `config`, with its PyTorch shape and random
+/// initialisation, in the order the modules' constructors fetch them (encoder, matcher,
+/// ray and cost embeddings, trunk, head). Ignored extras (`crate::is_ignored`) are not
+/// listed.
+pub(crate) fn recorded_tensors(config: &Config) -> Vec<(String, Vec<usize>, Init)> {
+    let recorder = Recorder::default();
+    // The recorder hands out every tensor asked for: building cannot fail.
+    if let Err(e) = Model::build(&VarBuilder::root(&recorder), config) {
+        unreachable!("a recorded build fetched nothing: {e}");
+    }
+    recorder.asked.into_inner()
+}
+
+/// Every tensor the network needs for `config`, with its PyTorch shape, in the order the
+/// modules' constructors fetch them. Ignored extras (`crate::is_ignored`) are not listed.
+pub fn expected_tensors(config: &Config) -> Vec<(String, Vec<usize>)> {
+    recorded_tensors(config).into_iter().map(|(name, shape, _)| (name, shape)).collect()
+}
+
 /// `y = x Wᵀ + b`, weight `[out, in]`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Linear {
-    pub weight: Tensor,
-    pub bias: Option<Tensor>,
+    /// The module's path (`encoder.blocks.0.attn.qkv`).
+    pub name: String,
+    pub weight: HostTensor,
+    pub bias: Option<HostTensor>,
 }
 
 impl Linear {
     pub fn new(vb: &VarBuilder, in_features: usize, out_features: usize) -> Result<Self, WeightsError> {
         Ok(Linear {
-            weight: vb.get(&[out_features, in_features], "weight")?,
-            bias: Some(vb.get(&[out_features], "bias")?),
+            name: vb.prefix().to_string(),
+            weight: vb.get(&[out_features, in_features], "weight", Init::fan_in(in_features))?,
+            bias: Some(vb.get(&[out_features], "bias", Init::BIAS)?),
         })
     }
     pub fn in_features(&self) -> usize {
@@ -80,22 +160,31 @@ impl Linear {
 /// LayerNorm over the last dimension with a learned affine.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LayerNorm {
-    pub weight: Tensor,
-    pub bias: Tensor,
+    /// The module's path.
+    pub name: String,
+    pub weight: HostTensor,
+    pub bias: HostTensor,
     pub eps: f32,
 }
 
 impl LayerNorm {
     pub fn new(vb: &VarBuilder, dim: usize, eps: f32) -> Result<Self, WeightsError> {
-        Ok(LayerNorm { weight: vb.get(&[dim], "weight")?, bias: vb.get(&[dim], "bias")?, eps })
+        Ok(LayerNorm {
+            name: vb.prefix().to_string(),
+            weight: vb.get(&[dim], "weight", Init::Normal { mean: 1.0, std: 0.05 })?,
+            bias: vb.get(&[dim], "bias", Init::BIAS)?,
+            eps,
+        })
     }
 }
 
 /// 2D convolution, weight `[out, in, k, k]`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Conv2d {
-    pub weight: Tensor,
-    pub bias: Option<Tensor>,
+    /// The module's path (the convolution's, where a BatchNorm is folded into it).
+    pub name: String,
+    pub weight: HostTensor,
+    pub bias: Option<HostTensor>,
     pub stride: usize,
     pub padding: usize,
 }
@@ -111,9 +200,10 @@ impl Conv2d {
         padding: usize,
         bias: bool,
     ) -> Result<Self, WeightsError> {
-        let weight = vb.get(&[out_channels, in_channels, kernel, kernel], "weight")?;
-        let bias = if bias { Some(vb.get(&[out_channels], "bias")?) } else { None };
-        Ok(Conv2d { weight, bias, stride, padding })
+        let fan_in = Init::fan_in(in_channels * kernel * kernel);
+        let weight = vb.get(&[out_channels, in_channels, kernel, kernel], "weight", fan_in)?;
+        let bias = if bias { Some(vb.get(&[out_channels], "bias", Init::BIAS)?) } else { None };
+        Ok(Conv2d { name: vb.prefix().to_string(), weight, bias, stride, padding })
     }
 
     /// A bias-free convolution followed by eval-mode BatchNorm (`vb_bn` holds `weight`,
@@ -129,20 +219,23 @@ impl Conv2d {
         padding: usize,
     ) -> Result<Self, WeightsError> {
         let mut conv = Conv2d::new(vb_conv, in_channels, out_channels, kernel, stride, padding, false)?;
-        let gamma = vb_bn.get(&[out_channels], "weight")?;
-        let beta = vb_bn.get(&[out_channels], "bias")?;
-        let mean = vb_bn.get(&[out_channels], "running_mean")?;
-        let var = vb_bn.get(&[out_channels], "running_var")?;
+        let c = [out_channels];
+        let gamma = vb_bn.get(&c, "weight", Init::Normal { mean: 1.0, std: 0.1 })?;
+        let beta = vb_bn.get(&c, "bias", Init::Normal { mean: 0.0, std: 0.05 })?;
+        let mean = vb_bn.get(&c, "running_mean", Init::Normal { mean: 0.0, std: 0.1 })?;
+        let var = vb_bn.get(&c, "running_var", Init::LogNormal { std: 0.3 })?;
+        // Over the values there are: a recorded build (no values) folds nothing.
+        let scales: Vec<f64> =
+            gamma.data.iter().zip(&var.data).map(|(g, v)| *g as f64 / (*v as f64 + BN_EPS).sqrt()).collect();
         let per_out = in_channels * kernel * kernel;
-        let mut bias = Vec::with_capacity(out_channels);
-        for o in 0..out_channels {
-            let scale = gamma.data[o] as f64 / (var.data[o] as f64 + BN_EPS).sqrt();
-            for w in &mut conv.weight.data[o * per_out..(o + 1) * per_out] {
+        for (weights, scale) in conv.weight.data.chunks_mut(per_out).zip(&scales) {
+            for w in weights {
                 *w = (*w as f64 * scale) as f32;
             }
-            bias.push((beta.data[o] as f64 - mean.data[o] as f64 * scale) as f32);
         }
-        conv.bias = Some(Tensor::new([out_channels], bias));
+        let bias = beta.data.iter().zip(&mean.data).zip(&scales);
+        let bias = bias.map(|((b, m), scale)| (*b as f64 - *m as f64 * scale) as f32).collect();
+        conv.bias = Some(HostTensor { shape: c.to_vec(), data: bias });
         Ok(conv)
     }
 
@@ -157,8 +250,10 @@ impl Conv2d {
 /// Transposed convolution with kernel = stride, no padding; weight `[in, out, k, k]`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ConvTranspose2d {
-    pub weight: Tensor,
-    pub bias: Option<Tensor>,
+    /// The module's path.
+    pub name: String,
+    pub weight: HostTensor,
+    pub bias: Option<HostTensor>,
     pub stride: usize,
 }
 
@@ -169,9 +264,12 @@ impl ConvTranspose2d {
         out_channels: usize,
         kernel: usize,
     ) -> Result<Self, WeightsError> {
+        // Kernel = stride: every output pixel sees one input pixel of each input channel.
+        let fan_in = Init::fan_in(in_channels);
         Ok(ConvTranspose2d {
-            weight: vb.get(&[in_channels, out_channels, kernel, kernel], "weight")?,
-            bias: Some(vb.get(&[out_channels], "bias")?),
+            name: vb.prefix().to_string(),
+            weight: vb.get(&[in_channels, out_channels, kernel, kernel], "weight", fan_in)?,
+            bias: Some(vb.get(&[out_channels], "bias", Init::BIAS)?),
             stride: kernel,
         })
     }
@@ -180,12 +278,15 @@ impl ConvTranspose2d {
 /// Per-channel residual scale `gamma`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LayerScale {
-    pub gamma: Tensor,
+    /// The module's path (`trunk.frame.ls1`).
+    pub name: String,
+    pub gamma: HostTensor,
 }
 
 impl LayerScale {
     pub fn new(vb: &VarBuilder, dim: usize) -> Result<Self, WeightsError> {
-        Ok(LayerScale { gamma: vb.get(&[dim], "gamma")? })
+        let gamma = vb.get(&[dim], "gamma", Init::Normal { mean: 0.1, std: 0.02 })?;
+        Ok(LayerScale { name: vb.prefix().to_string(), gamma })
     }
 }
 
@@ -269,12 +370,15 @@ impl Block {
 /// The DINOv2 / Depth-Anything-V2 ViT (MODEL.md §5.1).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Encoder {
+    /// The module's path (`encoder`): its own tensors are `{name}.cls_token` and
+    /// `{name}.pos_embed`.
+    pub name: String,
     /// `patch_embed.proj`: conv patch/patch, 3 → dim.
     pub patch_embed: Conv2d,
     /// `[1, 1, dim]`.
-    pub cls_token: Tensor,
+    pub cls_token: HostTensor,
     /// `[1, 1 + P², dim]`.
-    pub pos_embed: Tensor,
+    pub pos_embed: HostTensor,
     pub blocks: Vec<Block>,
     pub norm: LayerNorm,
     pub pos_grid: usize,
@@ -284,10 +388,12 @@ impl Encoder {
     pub fn new(vb: &VarBuilder, c: &Config) -> Result<Self, WeightsError> {
         let d = c.dim;
         let vb_blocks = vb.pp("blocks");
+        let tokens = Init::Normal { mean: 0.0, std: 0.1 };
         Ok(Encoder {
+            name: vb.prefix().to_string(),
+            cls_token: vb.get(&[1, 1, d], "cls_token", tokens)?,
+            pos_embed: vb.get(&[1, 1 + c.pos_grid * c.pos_grid, d], "pos_embed", tokens)?,
             patch_embed: Conv2d::new(&vb.pp("patch_embed").pp("proj"), 3, d, c.patch, c.patch, 0, true)?,
-            cls_token: vb.get(&[1, 1, d], "cls_token")?,
-            pos_embed: vb.get(&[1, 1 + c.pos_grid * c.pos_grid, d], "pos_embed")?,
             blocks: (0..c.encoder_depth)
                 .map(|i| Block::new(&vb_blocks.pp(i), c, false))
                 .collect::<Result<_, _>>()?,
@@ -479,11 +585,21 @@ impl Model {
     pub fn new(weights: Weights) -> Result<Model, WeightsError> {
         let config = weights.config().clone();
         let source = weights.source().to_string();
-        let tensors = RefCell::new(weights.into_tensors());
-        let vb = VarBuilder { tensors: &tensors, prefix: String::new(), source: &source };
-        let c = &config;
+        let loaded = Loaded { tensors: RefCell::new(weights.into_tensors()), source };
+        let model = Model::build(&VarBuilder::root(&loaded), &config)?;
+        if let Some(left) = loaded.tensors.borrow().keys().next() {
+            return Err(WeightsError {
+                file: loaded.source.clone(),
+                kind: WeightsErrorKind::ExtraTensor { name: left.clone() },
+            });
+        }
+        Ok(model)
+    }
+
+    /// Every module of `c`'s network, each fetching its tensors from `vb`.
+    fn build(vb: &VarBuilder, c: &Config) -> Result<Model, WeightsError> {
         let d = c.dim;
-        let model = Model {
+        Ok(Model {
             encoder: Encoder::new(&vb.pp("encoder"), c)?,
             matcher: Matcher::new(&vb.pp("matcher"))?,
             ray_embed: Conv2d::new(&vb.pp("ray_embed").pp("proj"), 6, d, c.patch, c.patch, 0, true)?,
@@ -492,15 +608,8 @@ impl Model {
             cost_merge: Mlp::new(&vb.pp("cost_merge"), 2 * d, d, d)?,
             trunk: Trunk::new(&vb.pp("trunk"), c)?,
             head: DptHead::new(&vb.pp("head"), c)?,
-            config,
-        };
-        if let Some(left) = tensors.borrow().keys().next() {
-            return Err(WeightsError {
-                file: source,
-                kind: WeightsErrorKind::ExtraTensor { name: left.clone() },
-            });
-        }
-        Ok(model)
+            config: c.clone(),
+        })
     }
 
     /// Opens, validates and builds from a weights file.
@@ -509,7 +618,7 @@ impl Model {
     }
 
     /// Validates and builds from in-memory tensors (e.g. [`crate::init_weights`]).
-    pub fn from_tensors(config: Config, tensors: Vec<(String, Tensor)>) -> Result<Model, WeightsError> {
+    pub fn from_tensors(config: Config, tensors: Vec<(String, HostTensor)>) -> Result<Model, WeightsError> {
         Model::new(Weights::from_tensors(config, tensors)?)
     }
 }
@@ -528,6 +637,24 @@ mod tests {
             assert!(m.head.refinenets[0].res_conf_unit1.is_some());
             assert!(m.trunk.frame.attn.q_norm.is_some() && m.encoder.blocks[0].attn.q_norm.is_none());
         }
+    }
+
+    /// Each module keeps its builder's path, which the GPU runtime labels its buffers
+    /// with: the names are written once, in the constructors.
+    #[test]
+    fn modules_keep_their_paths_as_names() {
+        let c = Config::tiny();
+        let m = Model::from_tensors(c.clone(), init_weights(&c, 5)).unwrap();
+        assert_eq!(m.encoder.name, "encoder");
+        assert_eq!(m.encoder.patch_embed.name, "encoder.patch_embed.proj");
+        assert_eq!(m.encoder.blocks[1].attn.qkv.name, "encoder.blocks.1.attn.qkv");
+        assert_eq!(m.matcher.layer1[0].conv2.name, "matcher.layer1.0.conv2");
+        assert_eq!(m.cost_merge.fc2.name, "cost_merge.fc2");
+        assert_eq!(m.trunk.global.ls2.name, "trunk.global.ls2");
+        assert_eq!(m.trunk.frame.attn.k_norm.as_ref().unwrap().name, "trunk.frame.attn.k_norm");
+        let unit = m.head.refinenets[0].res_conf_unit1.as_ref().unwrap();
+        assert_eq!(unit.conv1.name, "head.scratch.refinenet1.resConfUnit1.conv1");
+        assert!(matches!(&m.head.resize_layers[1], Resize::Up(t) if t.name == "head.resize_layers.1"));
     }
 
     #[test]

@@ -1,9 +1,10 @@
 //! Reading, validating and writing weights files (MODEL.md §6).
 
 use crate::config::{Config, ConfigError};
+use crate::expected_tensors;
 use crate::header;
-use crate::names::{canonical_name, expected_tensors, is_ignored};
-use crate::{Tensor, FORMAT, FORMAT_VERSION};
+use crate::names::{canonical_name, is_ignored};
+use crate::{HostTensor, FORMAT, FORMAT_VERSION};
 use safetensors::tensor::TensorView;
 use safetensors::Dtype;
 use std::collections::{BTreeMap, HashMap};
@@ -117,7 +118,8 @@ fn plan<E>(
     entries: &[E],
     view: impl Fn(&E) -> (&str, Dtype, &[usize]),
 ) -> Result<Vec<(usize, String)>, WeightsErrorKind> {
-    let expected: HashMap<String, Vec<usize>> = expected_tensors(config).into_iter().collect();
+    let list = expected_tensors(config);
+    let expected: HashMap<&str, &Vec<usize>> = list.iter().map(|(n, s)| (n.as_str(), s)).collect();
     let mut order: Vec<usize> = (0..entries.len()).collect();
     // Unstable (no scratch copy) but total: equal names keep their file order.
     order.sort_unstable_by(|a, b| view(&entries[*a]).0.cmp(view(&entries[*b]).0).then(a.cmp(b)));
@@ -132,7 +134,7 @@ fn plan<E>(
         if let Some(other) = seen.get(&canonical) {
             return Err(WeightsErrorKind::DuplicateTensor { name: other.clone(), alias: name.to_string() });
         }
-        let Some(want) = expected.get(&canonical) else {
+        let Some(&want) = expected.get(canonical.as_str()) else {
             return Err(WeightsErrorKind::ExtraTensor { name: name.to_string() });
         };
         if !matches!(dtype, Dtype::F32 | Dtype::F16 | Dtype::BF16) {
@@ -148,8 +150,8 @@ fn plan<E>(
         seen.insert(canonical.clone(), name.to_string());
         used.push((i, canonical));
     }
-    if let Some((name, _)) = expected_tensors(config).into_iter().find(|(n, _)| !seen.contains_key(n)) {
-        return Err(WeightsErrorKind::MissingTensor { name });
+    if let Some((name, _)) = list.iter().find(|(n, _)| !seen.contains_key(n)) {
+        return Err(WeightsErrorKind::MissingTensor { name: name.clone() });
     }
     Ok(used)
 }
@@ -157,7 +159,7 @@ fn plan<E>(
 /// Refuses values no forward pass survives: a NaN or infinity anywhere poisons every
 /// output it reaches, and a negative BatchNorm variance makes the folded scale
 /// `γ/√(var+eps)` NaN (MODEL.md §3).
-fn check_values(name: &str, tensor: &Tensor) -> Result<(), WeightsErrorKind> {
+fn check_values(name: &str, tensor: &HostTensor) -> Result<(), WeightsErrorKind> {
     let refuse = |problem: &'static str, bad: &dyn Fn(f32) -> bool| {
         let count = tensor.data.iter().filter(|v| bad(**v)).count();
         match tensor.data.iter().position(|v| bad(*v)) {
@@ -183,7 +185,7 @@ fn check_values(name: &str, tensor: &Tensor) -> Result<(), WeightsErrorKind> {
 #[derive(Debug, Clone)]
 pub struct Weights {
     config: Config,
-    tensors: BTreeMap<String, Tensor>,
+    tensors: BTreeMap<String, HostTensor>,
     source: String,
 }
 
@@ -218,7 +220,7 @@ impl Weights {
         let mut tensors = BTreeMap::new();
         for (i, canonical) in used {
             let e = &container.tensors[i];
-            let tensor = Tensor::new(e.shape.clone(), decode(e.dtype, container.bytes(e)));
+            let tensor = HostTensor::new(e.shape.clone(), decode(e.dtype, container.bytes(e)));
             check_values(&e.name, &tensor).map_err(fail)?;
             tensors.insert(canonical, tensor);
         }
@@ -226,12 +228,12 @@ impl Weights {
     }
 
     /// The same validation for tensors already in memory (e.g. [`crate::init_weights`]).
-    pub fn from_tensors(config: Config, tensors: Vec<(String, Tensor)>) -> Result<Weights, WeightsError> {
+    pub fn from_tensors(config: Config, tensors: Vec<(String, HostTensor)>) -> Result<Weights, WeightsError> {
         let source = "<memory>".to_string();
         let fail = |kind| WeightsError { file: source.clone(), kind };
         config.validate().map_err(|e| fail(WeightsErrorKind::Config(e)))?;
         let used = plan(&config, &tensors, |(n, t)| (n, Dtype::F32, &t.shape)).map_err(fail)?;
-        let mut slots: Vec<Option<Tensor>> = tensors.into_iter().map(|(_, t)| Some(t)).collect();
+        let mut slots: Vec<Option<HostTensor>> = tensors.into_iter().map(|(_, t)| Some(t)).collect();
         let mut out = BTreeMap::new();
         for (i, canonical) in used {
             let tensor = slots[i].take().expect("plan lists each entry once");
@@ -251,7 +253,7 @@ impl Weights {
     }
 
     /// A tensor by canonical name.
-    pub fn get(&self, name: &str) -> Option<&Tensor> {
+    pub fn get(&self, name: &str) -> Option<&HostTensor> {
         self.tensors.get(name)
     }
 
@@ -260,7 +262,7 @@ impl Weights {
         self.tensors.keys().map(|k| k.as_str())
     }
 
-    pub fn into_tensors(self) -> BTreeMap<String, Tensor> {
+    pub fn into_tensors(self) -> BTreeMap<String, HostTensor> {
         self.tensors
     }
 }
@@ -333,7 +335,7 @@ pub(crate) fn write_raw(
 pub fn save_safetensors(
     path: impl AsRef<Path>,
     config: &Config,
-    tensors: &[(String, Tensor)],
+    tensors: &[(String, HostTensor)],
 ) -> Result<(), WeightsError> {
     let raw: Vec<_> = tensors
         .iter()
@@ -356,7 +358,7 @@ mod tests {
         dir.join(name)
     }
 
-    fn raw_f32(tensors: &[(String, Tensor)]) -> Vec<(String, Dtype, Vec<usize>, Vec<u8>)> {
+    fn raw_f32(tensors: &[(String, HostTensor)]) -> Vec<(String, Dtype, Vec<usize>, Vec<u8>)> {
         tensors
             .iter()
             .map(|(n, t)| {

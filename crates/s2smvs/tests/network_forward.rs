@@ -13,7 +13,7 @@
 use s2smvs::network::{stage_totals, Attend, Context, Maps, NetworkGpu, Step, Tokens};
 use s2smvs::Gpu;
 use s2smvs_geometry::{rebase_to_first_view, Camera, DepthRange};
-use s2smvs_network::{init_weights, Config, Model, Tensor as HostTensor};
+use s2smvs_network::{init_weights, Config, HostTensor, Model};
 use s2smvs_reference::network::{
     embed, forward_with_intermediates, layer_norm, linear, mlp, normalise_images, resize_bicubic_pos_embed,
     rope_2d, Intermediates, NetworkOutputs,

@@ -300,7 +300,7 @@ mod tests {
     use super::*;
     use crate::network::matmul::tests::values;
     use crate::test_scenes::{self, assert_close, run};
-    use s2smvs_network::Tensor as HostTensor;
+    use s2smvs_network::HostTensor;
     use s2smvs_reference::network::scaled_dot_product_attention;
 
     /// One attention's inputs on the GPU, its output tensor and the reference's output.

@@ -595,7 +595,7 @@ mod tests {
     use super::*;
     use crate::network::layout::tests::random_tensor;
     use crate::test_scenes::{self, assert_close, run};
-    use s2smvs_network::Tensor as HostTensor;
+    use s2smvs_network::HostTensor;
     use s2smvs_reference::network::{add, conv2d, conv_transpose2d, relu};
 
     /// Every variant this device runs (Subgroups on lavapipe, where CI runs).

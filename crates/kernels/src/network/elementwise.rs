@@ -156,7 +156,7 @@ mod tests {
     use crate::network::matmul::tests::values;
     use crate::ray_map::upload_cameras;
     use crate::test_scenes::{self, assert_close, run};
-    use s2smvs_network::Tensor as HostTensor;
+    use s2smvs_network::HostTensor;
     use s2smvs_reference::network::{gelu_erf, outputs};
 
     #[test]

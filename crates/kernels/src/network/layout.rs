@@ -316,7 +316,7 @@ impl Layout {
 pub(crate) mod tests {
     use super::*;
     use crate::test_scenes::{self, assert_close, run};
-    use s2smvs_network::{SplitMix64, Tensor as HostTensor};
+    use s2smvs_network::{HostTensor, SplitMix64};
     use s2smvs_reference::network::{
         concat_last, image_to_tokens, matching_features, normalise_images, patchify, tokens_to_image,
     };

@@ -685,7 +685,7 @@ fn x_texels<'t>(
 pub(crate) mod tests {
     use super::*;
     use crate::test_scenes::{self, assert_close, run};
-    use s2smvs_network::Tensor as HostTensor;
+    use s2smvs_network::HostTensor;
     use s2smvs_reference::network::{gelu_erf, linear};
 
     /// Deterministic values in [-1, 1) without structure that could hide index errors.

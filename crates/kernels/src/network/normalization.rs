@@ -222,7 +222,7 @@ mod tests {
     use super::*;
     use crate::network::matmul::tests::values;
     use crate::test_scenes::{self, assert_close, run};
-    use s2smvs_network::{Tensor as HostTensor, ROPE_BASE, ROPE_OFFSET};
+    use s2smvs_network::{HostTensor, ROPE_BASE, ROPE_OFFSET};
     use s2smvs_reference::network::{layer_norm, rope_2d};
 
     #[test]

@@ -79,7 +79,8 @@ mod tests {
         // so zero padding instead of −inf would show at every border.
         for (b, c, h, w) in [(3usize, 5usize, 11usize, 8usize), (1, 2, 4, 4), (2, 3, 1, 7)] {
             let x = random_tensor(&[b, c, h, w], (h * w) as u64, 1.0);
-            let x = s2smvs_network::Tensor::new(x.shape.clone(), x.data.iter().map(|v| v - 1.0).collect());
+            let x =
+                s2smvs_network::HostTensor::new(x.shape.clone(), x.data.iter().map(|v| v - 1.0).collect());
             let want = max_pool2d(&x, 3, 2, 1);
             let input = gpu.upload("x", &x.data).unwrap();
             let output = gpu.zeros("y", want.numel() as u64 * 4).unwrap();

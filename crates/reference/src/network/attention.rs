@@ -2,7 +2,9 @@
 //! pre-norm LayerScale block (MODEL.md §5.1, §5.4).
 
 use super::ops::{add, count_multiply_adds, dot, gelu, layer_norm, linear, par_chunks, softmax};
-use s2smvs_network::{Attention, Block, LayerNorm, LayerScale, Linear, Mlp, Tensor, ROPE_BASE, ROPE_OFFSET};
+use s2smvs_network::{
+    Attention, Block, HostTensor, LayerNorm, LayerScale, Linear, Mlp, ROPE_BASE, ROPE_OFFSET,
+};
 
 /// The patch grid a frame block's tokens come from: token `n` is at row `n / width`,
 /// column `n % width`.
@@ -37,7 +39,12 @@ pub fn rope_2d(v: &mut [f32], y: usize, x: usize) {
 /// Scaled dot-product attention within groups: `q, k, v [G, N, heads·head_dim]`
 /// (head-major within a token, as PyTorch's `reshape(B, N, heads, head_dim)`), softmax
 /// over the N keys of the same group with scale `head_dim^−0.5`. Output has q's layout.
-pub fn scaled_dot_product_attention(q: &Tensor, k: &Tensor, v: &Tensor, heads: usize) -> Tensor {
+pub fn scaled_dot_product_attention(
+    q: &HostTensor,
+    k: &HostTensor,
+    v: &HostTensor,
+    heads: usize,
+) -> HostTensor {
     let [g, n, c] = q.dims();
     assert!(k.shape == q.shape && v.shape == q.shape, "sdpa: q/k/v shapes differ");
     let hd = c / heads;
@@ -61,14 +68,14 @@ pub fn scaled_dot_product_attention(q: &Tensor, k: &Tensor, v: &Tensor, heads: u
             }
         }
     });
-    Tensor::new([g, n, c], out)
+    HostTensor::new([g, n, c], out)
 }
 
-fn lin(x: &Tensor, l: &Linear) -> Tensor {
+fn lin(x: &HostTensor, l: &Linear) -> HostTensor {
     linear(x, &l.weight, l.bias.as_ref())
 }
 
-fn norm(x: &Tensor, n: &LayerNorm) -> Tensor {
+fn norm(x: &HostTensor, n: &LayerNorm) -> HostTensor {
     layer_norm(x, &n.weight, &n.bias, n.eps)
 }
 
@@ -76,7 +83,7 @@ fn norm(x: &Tensor, n: &LayerNorm) -> Tensor {
 /// G = 1 over all V·N tokens for the global block): `qkv` (rows q, k, v), per-head q/k
 /// LayerNorm when the module has them, 2D RoPE on q and k when `rope` gives the patch
 /// grid (position row + 1, column + 1), SDPA, `proj`.
-pub fn attention(x: &Tensor, attn: &Attention, rope: Option<PatchGrid>) -> Tensor {
+pub fn attention(x: &HostTensor, attn: &Attention, rope: Option<PatchGrid>) -> HostTensor {
     let [g, n, c] = x.dims();
     let heads = attn.heads;
     let hd = c / heads;
@@ -86,7 +93,7 @@ pub fn attention(x: &Tensor, attn: &Attention, rope: Option<PatchGrid>) -> Tenso
         for row in qkv.data.chunks(3 * c) {
             data.extend_from_slice(&row[which * c..(which + 1) * c]);
         }
-        Tensor::new([g * n * heads, hd], data)
+        HostTensor::new([g * n * heads, hd], data)
     };
     let (mut q, mut k, v) = (split(0), split(1), split(2));
     if let Some(qn) = &attn.q_norm {
@@ -110,17 +117,20 @@ pub fn attention(x: &Tensor, attn: &Attention, rope: Option<PatchGrid>) -> Tenso
 }
 
 /// `fc2(GELU(fc1 x))`.
-pub fn mlp(x: &Tensor, m: &Mlp) -> Tensor {
+pub fn mlp(x: &HostTensor, m: &Mlp) -> HostTensor {
     lin(&gelu(&lin(x, &m.fc1)), &m.fc2)
 }
 
-fn scaled(x: &Tensor, ls: &LayerScale) -> Tensor {
+fn scaled(x: &HostTensor, ls: &LayerScale) -> HostTensor {
     let c = ls.gamma.numel();
-    Tensor::new(x.shape.clone(), x.data.iter().enumerate().map(|(i, v)| v * ls.gamma.data[i % c]).collect())
+    HostTensor::new(
+        x.shape.clone(),
+        x.data.iter().enumerate().map(|(i, v)| v * ls.gamma.data[i % c]).collect(),
+    )
 }
 
 /// Pre-norm block: `x += ls1·attn(norm1 x)`, then `x += ls2·mlp(norm2 x)`.
-pub fn block(x: &Tensor, b: &Block, rope: Option<PatchGrid>) -> Tensor {
+pub fn block(x: &HostTensor, b: &Block, rope: Option<PatchGrid>) -> HostTensor {
     let x = add(x, &scaled(&attention(&norm(x, &b.norm1), &b.attn, rope), &b.ls1));
     add(&x, &scaled(&mlp(&norm(&x, &b.norm2), &b.mlp), &b.ls2))
 }
@@ -175,21 +185,21 @@ mod tests {
 
     #[test]
     fn attention_with_one_key_returns_its_value_and_is_a_convex_mix() {
-        let v = Tensor::new([1, 1, 4], vec![1.0, -2.0, 3.0, 0.5]);
-        let q = Tensor::new([1, 1, 4], vec![10.0, 0.0, -3.0, 1.0]);
-        let k = Tensor::new([1, 1, 4], vec![0.0, 7.0, 1.0, 1.0]);
+        let v = HostTensor::new([1, 1, 4], vec![1.0, -2.0, 3.0, 0.5]);
+        let q = HostTensor::new([1, 1, 4], vec![10.0, 0.0, -3.0, 1.0]);
+        let k = HostTensor::new([1, 1, 4], vec![0.0, 7.0, 1.0, 1.0]);
         assert_eq!(scaled_dot_product_attention(&q, &k, &v, 2).data, v.data);
         // Two keys, one head of dim 2: weights softmax(q·k/√2).
-        let q = Tensor::new([1, 2, 2], vec![1.0, 0.0, 0.0, 1.0]);
-        let k = Tensor::new([1, 2, 2], vec![2.0, 0.0, 0.0, 0.0]);
-        let v = Tensor::new([1, 2, 2], vec![1.0, 0.0, 0.0, 1.0]);
+        let q = HostTensor::new([1, 2, 2], vec![1.0, 0.0, 0.0, 1.0]);
+        let k = HostTensor::new([1, 2, 2], vec![2.0, 0.0, 0.0, 0.0]);
+        let v = HostTensor::new([1, 2, 2], vec![1.0, 0.0, 0.0, 1.0]);
         let o = scaled_dot_product_attention(&q, &k, &v, 1);
         let w = 1.0 / (1.0 + (-(2.0f64).sqrt()).exp());
         assert!((o.data[0] as f64 - w).abs() < 1e-6 && (o.data[1] as f64 - (1.0 - w)).abs() < 1e-6);
         assert!((o.data[2] - 0.5).abs() < 1e-6 && (o.data[3] - 0.5).abs() < 1e-6);
         // Groups do not see each other.
-        let q = Tensor::new([2, 1, 2], vec![1.0, 1.0, 1.0, 1.0]);
-        let v = Tensor::new([2, 1, 2], vec![1.0, 2.0, 3.0, 4.0]);
+        let q = HostTensor::new([2, 1, 2], vec![1.0, 1.0, 1.0, 1.0]);
+        let v = HostTensor::new([2, 1, 2], vec![1.0, 2.0, 3.0, 4.0]);
         assert_eq!(scaled_dot_product_attention(&q, &q, &v, 1).data, v.data);
     }
 }

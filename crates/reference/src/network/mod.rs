@@ -24,8 +24,8 @@ use crate::ray_map::ray_map;
 use glam::{DMat3, DVec2};
 use s2smvs_geometry::{scene_scale, Camera, DepthRange, GeometryError};
 use s2smvs_network::{
-    Conv2d, DptHead, Encoder, FeatureFusionBlock, LayerNorm, Matcher, Mlp, Model, ResidualConvUnit, Resize,
-    Tensor, Trunk, HEAD_SHUFFLE, IMAGE_MEAN, IMAGE_STD,
+    Conv2d, DptHead, Encoder, FeatureFusionBlock, HostTensor, LayerNorm, Matcher, Mlp, Model,
+    ResidualConvUnit, Resize, Trunk, HEAD_SHUFFLE, IMAGE_MEAN, IMAGE_STD,
 };
 
 /// Why a forward pass cannot run.
@@ -76,32 +76,32 @@ pub struct Intermediates {
     /// Ray-origin scale `s` used for the ray map (MODEL.md §1).
     pub scene_scale: f64,
     /// Encoder output after the final norm, cls token dropped: `[V, N, C]`.
-    pub encoder_tokens: Tensor,
+    pub encoder_tokens: HostTensor,
     /// Matcher output before L2 normalisation: `[V, 64, H/4, W/4]`.
-    pub matcher_features: Tensor,
+    pub matcher_features: HostTensor,
     /// Per-view cost volumes `[V, T, 2H/14, 2W/14]`.
-    pub cost_volumes: Tensor,
+    pub cost_volumes: HostTensor,
     /// Tokens after the ray merge: `[V, N, C]`.
-    pub ray_tokens: Tensor,
+    pub ray_tokens: HostTensor,
     /// Tokens after the cost merge, the trunk's input: `[V, N, C]`.
-    pub cost_tokens: Tensor,
+    pub cost_tokens: HostTensor,
     /// Output of each trunk step, `concat(frame out, global out)`: K x `[V, N, 2C]`.
-    pub trunk_steps: Vec<Tensor>,
+    pub trunk_steps: Vec<HostTensor>,
     /// Head output after pixel shuffle, channels (x, p1, p2, p3, u): `[V, 5, H, W]`.
-    pub head_output: Tensor,
+    pub head_output: HostTensor,
 }
 
 /// `conv2d` with a module's own weights, stride and padding.
-pub fn conv(x: &Tensor, c: &Conv2d) -> Tensor {
+pub fn conv(x: &HostTensor, c: &Conv2d) -> HostTensor {
     conv2d(x, &c.weight, c.bias.as_ref(), c.stride, c.padding)
 }
 
-fn norm(x: &Tensor, n: &LayerNorm) -> Tensor {
+fn norm(x: &HostTensor, n: &LayerNorm) -> HostTensor {
     layer_norm(x, &n.weight, &n.bias, n.eps)
 }
 
 /// ImageNet normalisation of RGB in [0, 1]: `images [V, 3, H, W]`.
-pub fn normalise_images(images: &Tensor) -> Tensor {
+pub fn normalise_images(images: &HostTensor) -> HostTensor {
     let [_, c, h, w] = images.dims();
     assert_eq!(c, 3);
     let data = images
@@ -113,18 +113,18 @@ pub fn normalise_images(images: &Tensor) -> Tensor {
             ((*v as f64 - IMAGE_MEAN[ch] as f64) / IMAGE_STD[ch] as f64) as f32
         })
         .collect();
-    Tensor::new(images.shape.clone(), data)
+    HostTensor::new(images.shape.clone(), data)
 }
 
 /// Patch embedding: a conv with stride = kernel, then `[V, C, h, w]` → `[V, h·w, C]`.
-pub fn embed(x: &Tensor, c: &Conv2d) -> Tensor {
+pub fn embed(x: &HostTensor, c: &Conv2d) -> HostTensor {
     image_to_tokens(&conv(x, c))
 }
 
 /// The DINOv2 encoder (MODEL.md §5.1) on normalised images `[V, 3, H, W]`: patch
 /// embedding, cls token prepended, position embedding (bicubically resized), blocks,
 /// final norm, cls token dropped → `[V, N, C]`.
-pub fn encoder(enc: &Encoder, images: &Tensor) -> Tensor {
+pub fn encoder(enc: &Encoder, images: &HostTensor) -> HostTensor {
     let [views, _, h, w] = images.dims();
     let p = enc.patch_embed.kernel();
     let (gh, gw) = (h / p, w / p);
@@ -138,7 +138,7 @@ pub fn encoder(enc: &Encoder, images: &Tensor) -> Tensor {
         let tokens = &patches.data[v * n * c..(v + 1) * n * c];
         data.extend(tokens.iter().zip(&pos.data[c..]).map(|(a, b)| a + b));
     }
-    let mut x = Tensor::new([views, n + 1, c], data);
+    let mut x = HostTensor::new([views, n + 1, c], data);
     for b in &enc.blocks {
         x = block(&x, b, None);
     }
@@ -147,12 +147,12 @@ pub fn encoder(enc: &Encoder, images: &Tensor) -> Tensor {
     for v in 0..views {
         out.extend_from_slice(&x.data[(v * (n + 1) + 1) * c..(v + 1) * (n + 1) * c]);
     }
-    Tensor::new([views, n, c], out)
+    HostTensor::new([views, n, c], out)
 }
 
 /// ResNet18 stem + layer1 (MODEL.md §3) on normalised images, BatchNorm folded:
 /// `[V, 64, H/4, W/4]`.
-pub fn matcher(m: &Matcher, images: &Tensor) -> Tensor {
+pub fn matcher(m: &Matcher, images: &HostTensor) -> HostTensor {
     let mut x = max_pool2d(&relu(&conv(images, &m.conv1)), 3, 2, 1);
     for b in &m.layer1 {
         let y = conv(&relu(&conv(&x, &b.conv1)), &b.conv2);
@@ -163,7 +163,7 @@ pub fn matcher(m: &Matcher, images: &Tensor) -> Tensor {
 
 /// Channel-first features `[V, C, h, w]`, each vector L2-normalised over channels (a
 /// zero vector stays zero), as the pixel-major maps the cost volume reads.
-pub fn matching_features(features: &Tensor) -> FeatureMaps {
+pub fn matching_features(features: &HostTensor) -> FeatureMaps {
     let [views, c, h, w] = features.dims();
     let mut data = Vec::with_capacity(features.numel());
     let mut v = vec![0.0f64; c];
@@ -183,22 +183,22 @@ pub fn matching_features(features: &Tensor) -> FeatureMaps {
 /// Per-view cost volumes `[V, T, 2H/patch, 2W/patch]` (MODEL.md §3, network mode) from
 /// the matcher's raw features.
 pub fn cost_volumes(
-    features: &Tensor,
+    features: &HostTensor,
     cameras: &[Camera],
     range: &DepthRange,
     hypotheses: usize,
     patch: usize,
-) -> Result<Tensor, GeometryError> {
+) -> Result<HostTensor, GeometryError> {
     let maps = matching_features(features);
     let (h, w) = (cameras[0].height as usize, cameras[0].width as usize);
     let (hc, wc) = (2 * h / patch, 2 * w / patch);
     let global = global_cost_volume(&maps, cameras, range, hypotheses)?;
     let values = values_f32(&view_volumes(&global, cameras, range, hypotheses, wc as u32, hc as u32));
-    Ok(Tensor::new([cameras.len(), hypotheses, hc, wc], values))
+    Ok(HostTensor::new([cameras.len(), hypotheses, hc, wc], values))
 }
 
 /// `t = merge(concat(t, other))` (ray and cost merges, MODEL.md §5.2-§5.3).
-pub fn merge(m: &Mlp, tokens: &Tensor, other: &Tensor) -> Tensor {
+pub fn merge(m: &Mlp, tokens: &HostTensor, other: &HostTensor) -> HostTensor {
     mlp(&concat_last(tokens, other), m)
 }
 
@@ -206,7 +206,7 @@ pub fn merge(m: &Mlp, tokens: &Tensor, other: &Tensor) -> Tensor {
 /// (within each view, 2D RoPE) and then the global block (over all V·N tokens); the
 /// step's output is `concat(frame out, global out)` `[V, N, 2C]` and the global block's
 /// output feeds the next step.
-pub fn trunk(t: &Trunk, tokens: &Tensor, grid: PatchGrid) -> Vec<Tensor> {
+pub fn trunk(t: &Trunk, tokens: &HostTensor, grid: PatchGrid) -> Vec<HostTensor> {
     let [views, n, c] = tokens.dims();
     let mut x = tokens.clone();
     let mut steps = Vec::with_capacity(t.steps);
@@ -220,7 +220,7 @@ pub fn trunk(t: &Trunk, tokens: &Tensor, grid: PatchGrid) -> Vec<Tensor> {
 }
 
 /// DPT residual conv unit: `x + conv2(ReLU(conv1(ReLU(x))))`.
-pub fn residual_conv_unit(x: &Tensor, u: &ResidualConvUnit) -> Tensor {
+pub fn residual_conv_unit(x: &HostTensor, u: &ResidualConvUnit) -> HostTensor {
     add(&conv(&relu(&conv(&relu(x), &u.conv1)), &u.conv2), x)
 }
 
@@ -228,10 +228,10 @@ pub fn residual_conv_unit(x: &Tensor, u: &ResidualConvUnit) -> Tensor {
 /// `size`, 1x1 `out_conv`.
 pub fn fusion_block(
     f: &FeatureFusionBlock,
-    x: &Tensor,
-    skip: Option<&Tensor>,
+    x: &HostTensor,
+    skip: Option<&HostTensor>,
     size: (usize, usize),
-) -> Tensor {
+) -> HostTensor {
     let mut out = x.clone();
     if let Some(s) = skip {
         let unit1 = f.res_conf_unit1.as_ref().expect("a fusion block with a skip input has resConfUnit1");
@@ -242,14 +242,20 @@ pub fn fusion_block(
     conv(&out, &f.out_conv)
 }
 
-fn spatial(t: &Tensor) -> (usize, usize) {
+fn spatial(t: &HostTensor) -> (usize, usize) {
     let [_, _, h, w] = t.dims();
     (h, w)
 }
 
 /// The DPT head (MODEL.md §5.5) on the trunk's step outputs (all K of them; the head
 /// picks `head.steps`), for images of `height x width`: `[V, 5, H, W]`.
-pub fn dpt_head(head: &DptHead, steps: &[Tensor], grid: PatchGrid, height: usize, width: usize) -> Tensor {
+pub fn dpt_head(
+    head: &DptHead,
+    steps: &[HostTensor],
+    grid: PatchGrid,
+    height: usize,
+    width: usize,
+) -> HostTensor {
     let mut levels = Vec::with_capacity(4);
     for i in 0..4 {
         let x = norm(&steps[head.steps[i] - 1], &head.norm);
@@ -272,7 +278,7 @@ pub fn dpt_head(head: &DptHead, steps: &[Tensor], grid: PatchGrid, height: usize
 /// Per-pixel outputs from the head's channels (x, p1, p2, p3, u) (MODEL.md §5.6):
 /// `D = exp(log d_min + log(d_max/d_min)·σ(x))`, `points = c_i + D·d`,
 /// `points_head = (p1, p2, p3)`, `confidence = 1 + exp(u)`.
-pub fn outputs(head_output: &Tensor, cameras: &[Camera], range: &DepthRange) -> NetworkOutputs {
+pub fn outputs(head_output: &HostTensor, cameras: &[Camera], range: &DepthRange) -> NetworkOutputs {
     let [views, ch, h, w] = head_output.dims();
     assert_eq!(ch, 5);
     let plane = h * w;
@@ -349,7 +355,7 @@ pub fn forward_with_intermediates(
     let cfg = &model.config;
     let views = cameras.len();
     let grid = PatchGrid { height: h / cfg.patch, width: w / cfg.patch };
-    let normalised = normalise_images(&Tensor::new([views, 3, h, w], images.to_vec()));
+    let normalised = normalise_images(&HostTensor::new([views, 3, h, w], images.to_vec()));
 
     let encoder_tokens = encoder(&model.encoder, &normalised);
 
@@ -361,7 +367,7 @@ pub fn forward_with_intermediates(
         Err(GeometryError::NoBaseline { .. }) => 1.0,
         Err(e) => return Err(e.into()),
     };
-    let rays = Tensor::new([views, 6, h, w], ray_map(cameras, scale));
+    let rays = HostTensor::new([views, 6, h, w], ray_map(cameras, scale));
     let ray_tokens = merge(&model.ray_merge, &encoder_tokens, &embed(&rays, &model.ray_embed));
 
     let matcher_features = matcher(&model.matcher, &normalised);

@@ -1,7 +1,7 @@
 //! The network's elementary operations, each PyTorch's semantics in plain f32 with f64
 //! accumulation. Image-like tensors are `[B, C, H, W]`; token-like ones `[..., C]`.
 
-use s2smvs_network::Tensor;
+use s2smvs_network::HostTensor;
 use std::cell::Cell;
 
 thread_local! {
@@ -66,7 +66,7 @@ pub fn dot(a: &[f32], b: &[f32]) -> f64 {
 }
 
 /// `y = x Wᵀ + b` over the last dimension: `x [..., in]`, `weight [out, in]`.
-pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Tensor {
+pub fn linear(x: &HostTensor, weight: &HostTensor, bias: Option<&HostTensor>) -> HostTensor {
     let [out_f, in_f] = weight.dims();
     assert_eq!(x.last_dim(), in_f, "linear: input {:?} vs weight {:?}", x.shape, weight.shape);
     let rows = x.numel() / in_f;
@@ -81,12 +81,12 @@ pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Tensor {
     });
     let mut shape = x.shape.clone();
     *shape.last_mut().unwrap() = out_f;
-    Tensor::new(shape, out)
+    HostTensor::new(shape, out)
 }
 
 /// LayerNorm over the last dimension: `(x − mean) / √(var + eps) · weight + bias`, the
 /// biased variance, statistics in f64.
-pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f32) -> Tensor {
+pub fn layer_norm(x: &HostTensor, weight: &HostTensor, bias: &HostTensor, eps: f32) -> HostTensor {
     let d = x.last_dim();
     assert!(weight.numel() == d && bias.numel() == d, "layer_norm: {:?} vs {:?}", x.shape, weight.shape);
     let mut out = x.data.clone();
@@ -98,7 +98,7 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f32) -> Tenso
             *v = ((*v as f64 - mean) * inv * weight.data[i] as f64 + bias.data[i] as f64) as f32;
         }
     }
-    Tensor::new(x.shape.clone(), out)
+    HostTensor::new(x.shape.clone(), out)
 }
 
 /// erfc for `z ≥ 2.5` by its continued fraction
@@ -157,17 +157,17 @@ pub fn gelu_erf(x: f32) -> f32 {
     (0.5 * x * erfc(-x / std::f64::consts::SQRT_2)) as f32
 }
 
-pub fn gelu(x: &Tensor) -> Tensor {
-    Tensor::new(x.shape.clone(), x.data.iter().map(|v| gelu_erf(*v)).collect())
+pub fn gelu(x: &HostTensor) -> HostTensor {
+    HostTensor::new(x.shape.clone(), x.data.iter().map(|v| gelu_erf(*v)).collect())
 }
 
-pub fn relu(x: &Tensor) -> Tensor {
-    Tensor::new(x.shape.clone(), x.data.iter().map(|v| v.max(0.0)).collect())
+pub fn relu(x: &HostTensor) -> HostTensor {
+    HostTensor::new(x.shape.clone(), x.data.iter().map(|v| v.max(0.0)).collect())
 }
 
-pub fn add(a: &Tensor, b: &Tensor) -> Tensor {
+pub fn add(a: &HostTensor, b: &HostTensor) -> HostTensor {
     assert_eq!(a.shape, b.shape, "add");
-    Tensor::new(a.shape.clone(), a.data.iter().zip(&b.data).map(|(x, y)| x + y).collect())
+    HostTensor::new(a.shape.clone(), a.data.iter().zip(&b.data).map(|(x, y)| x + y).collect())
 }
 
 /// Softmax of one row, max-subtracted, sum in f64.
@@ -184,7 +184,7 @@ pub fn softmax(row: &mut [f64]) {
 }
 
 /// Concatenation along the last dimension (`torch.cat(dim=-1)`).
-pub fn concat_last(a: &Tensor, b: &Tensor) -> Tensor {
+pub fn concat_last(a: &HostTensor, b: &HostTensor) -> HostTensor {
     let (da, db) = (a.last_dim(), b.last_dim());
     assert_eq!(a.numel() / da, b.numel() / db, "concat_last: {:?} vs {:?}", a.shape, b.shape);
     let mut out = Vec::with_capacity(a.numel() + b.numel());
@@ -194,11 +194,11 @@ pub fn concat_last(a: &Tensor, b: &Tensor) -> Tensor {
     }
     let mut shape = a.shape.clone();
     *shape.last_mut().unwrap() = da + db;
-    Tensor::new(shape, out)
+    HostTensor::new(shape, out)
 }
 
 /// `[B, C, H, W]` → `[B, H·W, C]` (`flatten(2).transpose(1, 2)`).
-pub fn image_to_tokens(x: &Tensor) -> Tensor {
+pub fn image_to_tokens(x: &HostTensor) -> HostTensor {
     let [b, c, h, w] = x.dims();
     let hw = h * w;
     let mut out = vec![0.0f32; x.numel()];
@@ -209,7 +209,7 @@ pub fn image_to_tokens(x: &Tensor) -> Tensor {
             }
         }
     }
-    Tensor::new([b, hw, c], out)
+    HostTensor::new([b, hw, c], out)
 }
 
 /// Non-overlapping `p x p` patches of `[B, C, H, W]` as rows `[B, (H/p)·(W/p), row]`:
@@ -217,7 +217,7 @@ pub fn image_to_tokens(x: &Tensor) -> Tensor {
 /// and zeros from `C·p²` up to `row` (≥ `C·p²`); sides past the last whole patch are
 /// dropped, as a stride-p convolution drops them. A stride-p `p x p` convolution is this
 /// times its weight `[Cout, C·p²]` (`unfold` in PyTorch's terms).
-pub fn patchify(x: &Tensor, p: usize, row: usize) -> Tensor {
+pub fn patchify(x: &HostTensor, p: usize, row: usize) -> HostTensor {
     let [b, c, h, w] = x.dims();
     let (gh, gw) = (h / p, w / p);
     assert!(row >= c * p * p, "patchify: rows of {row} hold fewer than {c}·{p}² values");
@@ -237,11 +237,11 @@ pub fn patchify(x: &Tensor, p: usize, row: usize) -> Tensor {
             }
         }
     }
-    Tensor::new([b, gh * gw, row], out)
+    HostTensor::new([b, gh * gw, row], out)
 }
 
 /// `[B, H·W, C]` → `[B, C, H, W]` (`permute(0, 2, 1).reshape(B, C, H, W)`).
-pub fn tokens_to_image(x: &Tensor, h: usize, w: usize) -> Tensor {
+pub fn tokens_to_image(x: &HostTensor, h: usize, w: usize) -> HostTensor {
     let [b, n, c] = x.dims();
     assert_eq!(n, h * w, "tokens_to_image: {n} tokens is not {h} x {w}");
     let mut out = vec![0.0f32; x.numel()];
@@ -252,12 +252,18 @@ pub fn tokens_to_image(x: &Tensor, h: usize, w: usize) -> Tensor {
             }
         }
     }
-    Tensor::new([b, c, h, w], out)
+    HostTensor::new([b, c, h, w], out)
 }
 
 /// 2D convolution, PyTorch semantics: `x [B, Cin, H, W]`, `weight [Cout, Cin, kh, kw]`,
 /// zero padding, output `(H + 2p − kh)/s + 1` per side.
-pub fn conv2d(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, stride: usize, padding: usize) -> Tensor {
+pub fn conv2d(
+    x: &HostTensor,
+    weight: &HostTensor,
+    bias: Option<&HostTensor>,
+    stride: usize,
+    padding: usize,
+) -> HostTensor {
     let [b, cin, h, w] = x.dims();
     let [cout, wcin, kh, kw] = weight.dims();
     assert_eq!(cin, wcin, "conv2d: input {:?} vs weight {:?}", x.shape, weight.shape);
@@ -300,12 +306,12 @@ pub fn conv2d(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, stride: usize,
             }
         }
     }
-    Tensor::new([b, cout, ho, wo], out)
+    HostTensor::new([b, cout, ho, wo], out)
 }
 
 /// Max pooling, kernel `k`, stride `s`, padding `p` with −∞ (PyTorch `max_pool2d`,
 /// `ceil_mode=False`): output `(H + 2p − k)/s + 1` per side.
-pub fn max_pool2d(x: &Tensor, kernel: usize, stride: usize, padding: usize) -> Tensor {
+pub fn max_pool2d(x: &HostTensor, kernel: usize, stride: usize, padding: usize) -> HostTensor {
     let [b, c, h, w] = x.dims();
     let ho = (h + 2 * padding - kernel) / stride + 1;
     let wo = (w + 2 * padding - kernel) / stride + 1;
@@ -327,13 +333,18 @@ pub fn max_pool2d(x: &Tensor, kernel: usize, stride: usize, padding: usize) -> T
             }
         }
     }
-    Tensor::new([b, c, ho, wo], out)
+    HostTensor::new([b, c, ho, wo], out)
 }
 
 /// Transposed convolution with kernel = stride and no padding (the DPT up-samplers):
 /// `weight [Cin, Cout, k, k]` (PyTorch layout),
 /// `out[co, y·k + i, x·k + j] = b[co] + Σ_ci x[ci, y, x] · w[ci, co, i, j]`.
-pub fn conv_transpose2d(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, stride: usize) -> Tensor {
+pub fn conv_transpose2d(
+    x: &HostTensor,
+    weight: &HostTensor,
+    bias: Option<&HostTensor>,
+    stride: usize,
+) -> HostTensor {
     let [b, cin, h, w] = x.dims();
     let [wcin, cout, kh, kw] = weight.dims();
     assert_eq!(cin, wcin, "conv_transpose2d: input {:?} vs weight {:?}", x.shape, weight.shape);
@@ -362,7 +373,7 @@ pub fn conv_transpose2d(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, stri
             }
         }
     }
-    Tensor::new([b, cout, ho, wo], out)
+    HostTensor::new([b, cout, ho, wo], out)
 }
 
 /// Bilinear taps `(i0, i1, λ1)` of output index `dst` (PyTorch `upsample_bilinear2d`
@@ -385,7 +396,7 @@ fn bilinear_taps(dst: usize, input: usize, output: usize, align_corners: bool) -
 
 /// Bilinear resize of `[B, C, H, W]` to `out_h x out_w` (PyTorch `interpolate(size=…,
 /// mode='bilinear', align_corners=…)`, no antialias).
-pub fn resize_bilinear(x: &Tensor, out_h: usize, out_w: usize, align_corners: bool) -> Tensor {
+pub fn resize_bilinear(x: &HostTensor, out_h: usize, out_w: usize, align_corners: bool) -> HostTensor {
     let [b, c, h, w] = x.dims();
     let ys: Vec<_> = (0..out_h).map(|i| bilinear_taps(i, h, out_h, align_corners)).collect();
     let xs: Vec<_> = (0..out_w).map(|i| bilinear_taps(i, w, out_w, align_corners)).collect();
@@ -400,7 +411,7 @@ pub fn resize_bilinear(x: &Tensor, out_h: usize, out_w: usize, align_corners: bo
             }
         }
     }
-    Tensor::new([b, c, out_h, out_w], out)
+    HostTensor::new([b, c, out_h, out_w], out)
 }
 
 /// Keys' cubic convolution weight with `a = −0.75` (PyTorch's bicubic) for the four taps
@@ -426,7 +437,7 @@ fn bicubic_taps(dst: usize, input: usize, scale_factor: f64) -> ([usize; 4], [f6
 /// Bicubic resize of `[B, C, H, W]` (PyTorch `interpolate(scale_factor=(sf_h, sf_w),
 /// mode='bicubic', align_corners=False)`, no antialias): output `floor(H·sf_h) x
 /// floor(W·sf_w)`, source `(i + 0.5)/sf − 0.5`, taps clamped to the border.
-pub fn resize_bicubic(x: &Tensor, scale_h: f64, scale_w: f64) -> Tensor {
+pub fn resize_bicubic(x: &HostTensor, scale_h: f64, scale_w: f64) -> HostTensor {
     let [b, c, h, w] = x.dims();
     let (oh, ow) = ((h as f64 * scale_h).floor() as usize, (w as f64 * scale_w).floor() as usize);
     let ys: Vec<_> = (0..oh).map(|i| bicubic_taps(i, h, scale_h)).collect();
@@ -444,14 +455,14 @@ pub fn resize_bicubic(x: &Tensor, scale_h: f64, scale_w: f64) -> Tensor {
             }
         }
     }
-    Tensor::new([b, c, oh, ow], out)
+    HostTensor::new([b, c, oh, ow], out)
 }
 
 /// DINOv2's `interpolate_pos_encoding` (MODEL.md §5.1): `pos_embed [1, 1 + P², C]` for a
 /// `grid_h x grid_w` patch grid. The P x P patch part is resized bicubically with scale
 /// factors `((grid_h + 0.1)/P, (grid_w + 0.1)/P)`; the cls part is kept. A P x P grid
 /// uses the embedding unchanged.
-pub fn resize_bicubic_pos_embed(pos_embed: &Tensor, grid_h: usize, grid_w: usize) -> Tensor {
+pub fn resize_bicubic_pos_embed(pos_embed: &HostTensor, grid_h: usize, grid_w: usize) -> HostTensor {
     let [one, n, c] = pos_embed.dims();
     assert_eq!(one, 1);
     let p = ((n - 1) as f64).sqrt().round() as usize;
@@ -460,7 +471,7 @@ pub fn resize_bicubic_pos_embed(pos_embed: &Tensor, grid_h: usize, grid_w: usize
         return pos_embed.clone();
     }
     let offset = s2smvs_network::POS_EMBED_OFFSET;
-    let patch = Tensor::new([1, p * p, c], pos_embed.data[c..].to_vec());
+    let patch = HostTensor::new([1, p * p, c], pos_embed.data[c..].to_vec());
     let resized = resize_bicubic(
         &tokens_to_image(&patch, p, p),
         (grid_h as f64 + offset) / p as f64,
@@ -470,12 +481,12 @@ pub fn resize_bicubic_pos_embed(pos_embed: &Tensor, grid_h: usize, grid_w: usize
     assert!(oh == grid_h && ow == grid_w, "bicubic resize gave {oh} x {ow}, expected {grid_h} x {grid_w}");
     let mut data = pos_embed.data[..c].to_vec();
     data.extend(image_to_tokens(&resized).data);
-    Tensor::new([1, 1 + grid_h * grid_w, c], data)
+    HostTensor::new([1, 1 + grid_h * grid_w, c], data)
 }
 
 /// PyTorch `pixel_shuffle(r)`: `[B, C·r², H, W]` → `[B, C, H·r, W·r]` with
 /// `out[c, h·r + i, w·r + j] = in[c·r² + i·r + j, h, w]`.
-pub fn pixel_shuffle(x: &Tensor, r: usize) -> Tensor {
+pub fn pixel_shuffle(x: &HostTensor, r: usize) -> HostTensor {
     let [b, cr, h, w] = x.dims();
     assert_eq!(cr % (r * r), 0, "pixel_shuffle: {cr} channels are not a multiple of {r}²");
     let c = cr / (r * r);
@@ -492,16 +503,16 @@ pub fn pixel_shuffle(x: &Tensor, r: usize) -> Tensor {
             }
         }
     }
-    Tensor::new([b, c, ho, wo], out)
+    HostTensor::new([b, c, ho, wo], out)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn t(shape: &[usize], f: impl Fn(usize) -> f32) -> Tensor {
+    fn t(shape: &[usize], f: impl Fn(usize) -> f32) -> HostTensor {
         let n = shape.iter().product();
-        Tensor::new(shape.to_vec(), (0..n).map(f).collect())
+        HostTensor::new(shape.to_vec(), (0..n).map(f).collect())
     }
 
     fn close(a: f64, b: f64, tol: f64) -> bool {
@@ -542,12 +553,12 @@ mod tests {
 
     #[test]
     fn linear_and_layer_norm_by_hand() {
-        let x = Tensor::new([2, 3], vec![1.0, 2.0, 3.0, -1.0, 0.0, 1.0]);
-        let w = Tensor::new([2, 3], vec![1.0, 0.0, -1.0, 0.5, 0.5, 0.5]);
-        let b = Tensor::new([2], vec![0.25, -1.0]);
+        let x = HostTensor::new([2, 3], vec![1.0, 2.0, 3.0, -1.0, 0.0, 1.0]);
+        let w = HostTensor::new([2, 3], vec![1.0, 0.0, -1.0, 0.5, 0.5, 0.5]);
+        let b = HostTensor::new([2], vec![0.25, -1.0]);
         assert_eq!(linear(&x, &w, Some(&b)).data, vec![-1.75, 2.0, -1.75, -1.0]);
-        let g = Tensor::new([3], vec![1.0, 2.0, 1.0]);
-        let beta = Tensor::new([3], vec![0.0, 0.0, 1.0]);
+        let g = HostTensor::new([3], vec![1.0, 2.0, 1.0]);
+        let beta = HostTensor::new([3], vec![0.0, 0.0, 1.0]);
         let y = layer_norm(&x, &g, &beta, 0.0);
         let s = (2.0f64 / 3.0).sqrt();
         for (a, e) in y.data.iter().zip([-1.0 / s, 0.0, 1.0 / s + 1.0, -1.0 / s, 0.0, 1.0 / s + 1.0]) {
@@ -561,12 +572,12 @@ mod tests {
         // the convolution drops.
         let x = t(&[2, 3, 17, 11], |i| ((i * 13) % 17) as f32 * 0.125 - 1.0);
         let w = t(&[4, 3, 5, 5], |i| ((i * 7) % 9) as f32 * 0.25 - 1.0);
-        let b = Tensor::new([4], vec![0.5, -0.25, 0.0, 1.0]);
+        let b = HostTensor::new([4], vec![0.5, -0.25, 0.0, 1.0]);
         let conv = image_to_tokens(&conv2d(&x, &w, Some(&b), 5, 0));
         let rows = patchify(&x, 5, 76);
         assert_eq!(rows.shape, vec![2, 3 * 2, 76]);
         assert!(rows.data.chunks(76).all(|r| r[75] == 0.0), "the padding column is zero");
-        let padded = Tensor::new(
+        let padded = HostTensor::new(
             [4, 76],
             w.data.chunks(75).flat_map(|r| r.iter().copied().chain([9.0])).collect::<Vec<_>>(),
         );
@@ -581,7 +592,7 @@ mod tests {
     fn conv2d_against_the_formula() {
         let x = t(&[1, 2, 5, 4], |i| ((i * 7) % 11) as f32 - 5.0);
         let w = t(&[3, 2, 3, 3], |i| ((i * 5) % 7) as f32 * 0.25 - 0.75);
-        let b = Tensor::new([3], vec![0.5, -0.5, 1.0]);
+        let b = HostTensor::new([3], vec![0.5, -0.5, 1.0]);
         let y = conv2d(&x, &w, Some(&b), 2, 1);
         assert_eq!(y.shape, vec![1, 3, 3, 2]);
         let at = |c: usize, yy: isize, xx: isize| {
@@ -604,7 +615,7 @@ mod tests {
             assert!((y.data[(co * 3 + oy) * 2 + ox] - s).abs() < 1e-5);
         }
         // A 1x1 identity convolution.
-        let id = Tensor::new([2, 2, 1, 1], vec![1.0, 0.0, 0.0, 1.0]);
+        let id = HostTensor::new([2, 2, 1, 1], vec![1.0, 0.0, 0.0, 1.0]);
         assert_eq!(conv2d(&x, &id, None, 1, 0).data, x.data);
     }
 
@@ -621,9 +632,9 @@ mod tests {
 
     #[test]
     fn conv_transpose_places_each_input_pixel_in_its_own_block() {
-        let x = Tensor::new([1, 2, 1, 2], vec![1.0, 2.0, 10.0, 20.0]);
+        let x = HostTensor::new([1, 2, 1, 2], vec![1.0, 2.0, 10.0, 20.0]);
         let w = t(&[2, 1, 2, 2], |i| i as f32); // ci 0: 0 1 2 3, ci 1: 4 5 6 7
-        let y = conv_transpose2d(&x, &w, Some(&Tensor::new([1], vec![0.5])), 2);
+        let y = conv_transpose2d(&x, &w, Some(&HostTensor::new([1], vec![0.5])), 2);
         assert_eq!(y.shape, vec![1, 1, 2, 4]);
         // out[i, x·2 + j] = 0.5 + x0·w0[i,j] + x1·w1[i,j]
         let want = |px: usize, i: usize, j: usize| {
@@ -652,7 +663,7 @@ mod tests {
             (1.0 - ly) * ((1.0 - lx) * v(0, 1) + lx * v(0, 2)) + ly * ((1.0 - lx) * v(1, 1) + lx * v(1, 2));
         assert!((y.data[9 + 3] as f64 - want).abs() < 1e-5);
         // align_corners=false: 2x upsampling of [a, b] gives [a, .75a+.25b, .25a+.75b, b].
-        let x = Tensor::new([1, 1, 1, 2], vec![0.0, 4.0]);
+        let x = HostTensor::new([1, 1, 1, 2], vec![0.0, 4.0]);
         assert_eq!(resize_bilinear(&x, 1, 4, false).data, vec![0.0, 1.0, 3.0, 4.0]);
         // and 16 → 14 (refinenet1's down-size) stays within the input's range.
         let x = t(&[1, 1, 16, 16], |i| i as f32);
@@ -729,8 +740,10 @@ mod tests {
         assert_eq!(tok.shape, vec![2, 4, 3]);
         assert_eq!(tok.data[(4 + 1) * 3 + 2], x.data[(3 + 2) * 4 + 1]);
         assert_eq!(tokens_to_image(&tok, 2, 2), x);
-        let c =
-            concat_last(&Tensor::new([2, 1], vec![1.0, 2.0]), &Tensor::new([2, 2], vec![3.0, 4.0, 5.0, 6.0]));
+        let c = concat_last(
+            &HostTensor::new([2, 1], vec![1.0, 2.0]),
+            &HostTensor::new([2, 2], vec![3.0, 4.0, 5.0, 6.0]),
+        );
         assert_eq!(c.data, vec![1.0, 3.0, 4.0, 2.0, 5.0, 6.0]);
     }
 

@@ -118,8 +118,8 @@ fn the_architecture_count_of_multiply_adds_is_what_the_reference_computes() {
     let (images, cameras, range) = scene();
     let (h, w) = (H as usize, W as usize);
     let (_, inter) = forward_with_intermediates(&model, &images, &cameras, &range).unwrap();
-    let normalised = normalise_images(&Tensor::new([3, 3, h, w], images.clone()));
-    let rays = Tensor::new([3, 6, h, w], ray_map(&cameras, inter.scene_scale));
+    let normalised = normalise_images(&HostTensor::new([3, 3, h, w], images.clone()));
+    let rays = HostTensor::new([3, 6, h, w], ray_map(&cameras, inter.scene_scale));
     let grid = PatchGrid { height: h / 14, width: w / 14 };
     let counted = |f: &dyn Fn()| {
         let before = multiply_adds();
@@ -153,19 +153,19 @@ fn the_trunk_alternates_frame_and_global_blocks_and_feeds_the_global_output_forw
     let model = tiny_model(3);
     let c = &model.config;
     let grid = PatchGrid { height: 2, width: 3 };
-    let x = Tensor::new(
+    let x = HostTensor::new(
         [2, 6, c.dim],
         (0..2 * 6 * c.dim).map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0).collect(),
     );
     let steps = trunk(&model.trunk, &x, grid);
     assert_eq!(steps.len(), 2);
-    let halves = |t: &Tensor| {
+    let halves = |t: &HostTensor| {
         let (mut a, mut b) = (Vec::new(), Vec::new());
         for row in t.data.chunks(2 * c.dim) {
             a.extend_from_slice(&row[..c.dim]);
             b.extend_from_slice(&row[c.dim..]);
         }
-        (Tensor::new([2, 6, c.dim], a), Tensor::new([2, 6, c.dim], b))
+        (HostTensor::new([2, 6, c.dim], a), HostTensor::new([2, 6, c.dim], b))
     };
     let mut input = x.clone();
     for step in &steps {
@@ -196,7 +196,7 @@ fn the_head_reads_the_configured_steps() {
     let c = &model.config; // head_steps [1, 1, 2, 2]
     let grid = PatchGrid { height: 2, width: 4 };
     let mk = |s: usize| {
-        Tensor::new(
+        HostTensor::new(
             [1, 8, 2 * c.dim],
             (0..8 * 2 * c.dim).map(|i| (((i + 97 * s) * 31) % 101) as f32 / 50.0 - 1.0).collect(),
         )
@@ -212,7 +212,7 @@ fn the_head_reads_the_configured_steps() {
 
 #[test]
 fn matching_features_are_unit_vectors_and_zero_stays_zero() {
-    let mut f = Tensor::new([1, 3, 1, 2], vec![3.0, 0.0, 0.0, 0.0, 4.0, 0.0]);
+    let mut f = HostTensor::new([1, 3, 1, 2], vec![3.0, 0.0, 0.0, 0.0, 4.0, 0.0]);
     let m = matching_features(&f);
     assert_eq!((m.views, m.width, m.height, m.channels), (1, 2, 1, 3));
     assert_eq!(m.data, vec![0.6, 0.0, 0.8, 0.0, 0.0, 0.0]);
@@ -228,7 +228,7 @@ fn outputs_follow_the_formulas() {
     cams[0].width = 2;
     cams[0].height = 1;
     // x = 0 → σ = 1/2 → D = √(d_min d_max); x = −∞-ish → d_min.
-    let head = Tensor::new([1, 5, 1, 2], vec![0.0, -40.0, 1.0, 2.0, 3.0, 4.0, 0.0, -1.0, 0.5, 1.0]);
+    let head = HostTensor::new([1, 5, 1, 2], vec![0.0, -40.0, 1.0, 2.0, 3.0, 4.0, 0.0, -1.0, 0.5, 1.0]);
     let o = outputs(&head, &cams, &range);
     assert!(((o.depth[0] as f64) / (range.min * range.max).sqrt() - 1.0).abs() < 1e-6);
     assert!(((o.depth[1] as f64) / range.min - 1.0).abs() < 1e-6);

@@ -59,19 +59,16 @@ pub struct Attention {
 }
 
 impl Attention {
-    pub fn new(cx: &mut Context<'_, '_>, name: &str, a: &host::Attention) -> Result<Attention, GpuError> {
+    pub fn new(cx: &mut Context<'_, '_>, a: &host::Attention) -> Result<Attention, GpuError> {
         let gpu = cx.gpu;
-        let norm = |n: &Option<host::LayerNorm>, what: &str| {
-            n.as_ref().map(|n| LayerNorm::new(gpu, &format!("{name}.{what}"), n)).transpose()
-        };
-        let mut part = |i: usize, what: &str| Linear::part(cx, &format!("{name}.qkv ({what})"), &a.qkv, i, 3);
+        let norm = |n: &Option<host::LayerNorm>| n.as_ref().map(|n| LayerNorm::new(gpu, n)).transpose();
         Ok(Attention {
-            q: part(0, "q")?,
-            k: part(1, "k")?,
-            v: part(2, "v")?,
-            q_norm: norm(&a.q_norm, "q_norm")?,
-            k_norm: norm(&a.k_norm, "k_norm")?,
-            proj: Linear::new(cx, &format!("{name}.proj"), &a.proj)?,
+            q: Linear::part(cx, &a.qkv, ("q", 0, 3))?,
+            k: Linear::part(cx, &a.qkv, ("k", 1, 3))?,
+            v: Linear::part(cx, &a.qkv, ("v", 2, 3))?,
+            q_norm: norm(&a.q_norm)?,
+            k_norm: norm(&a.k_norm)?,
+            proj: Linear::new(cx, &a.proj)?,
             heads: a.heads as u32,
         })
     }
@@ -123,15 +120,16 @@ pub struct Block {
 }
 
 impl Block {
-    pub fn new(cx: &mut Context<'_, '_>, name: &str, b: &host::Block) -> Result<Block, GpuError> {
+    pub fn new(cx: &mut Context<'_, '_>, b: &host::Block) -> Result<Block, GpuError> {
         let gpu: &Gpu = cx.gpu;
+        let scale = |s: &host::LayerScale| gpu.upload(&format!("{}.gamma", s.name), &s.gamma.data);
         Ok(Block {
-            norm1: LayerNorm::new(gpu, &format!("{name}.norm1"), &b.norm1)?,
-            attn: Attention::new(cx, &format!("{name}.attn"), &b.attn)?,
-            ls1: gpu.upload(&format!("{name}.ls1.gamma"), &b.ls1.gamma.data)?,
-            norm2: LayerNorm::new(gpu, &format!("{name}.norm2"), &b.norm2)?,
-            mlp: Mlp::new(cx, &format!("{name}.mlp"), &b.mlp)?,
-            ls2: gpu.upload(&format!("{name}.ls2.gamma"), &b.ls2.gamma.data)?,
+            norm1: LayerNorm::new(gpu, &b.norm1)?,
+            attn: Attention::new(cx, &b.attn)?,
+            ls1: scale(&b.ls1)?,
+            norm2: LayerNorm::new(gpu, &b.norm2)?,
+            mlp: Mlp::new(cx, &b.mlp)?,
+            ls2: scale(&b.ls2)?,
         })
     }
 

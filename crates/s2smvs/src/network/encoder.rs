@@ -21,19 +21,15 @@ pub struct Encoder {
 impl Encoder {
     pub fn new(cx: &mut Context<'_, '_>, e: &host::Encoder) -> Result<Encoder, GpuError> {
         let gpu = cx.gpu;
+        let own = |what: &str, t: &host::HostTensor| gpu.upload(&format!("{}.{what}", e.name), &t.data);
         Ok(Encoder {
-            patch_embed: PatchEmbed::new(cx, "encoder.patch_embed.proj", &e.patch_embed)?,
-            cls_token: gpu.upload("encoder.cls_token", &e.cls_token.data)?,
-            pos_embed: gpu.upload("encoder.pos_embed", &e.pos_embed.data)?,
+            patch_embed: PatchEmbed::new(cx, &e.patch_embed)?,
+            cls_token: own("cls_token", &e.cls_token)?,
+            pos_embed: own("pos_embed", &e.pos_embed)?,
             pos_grid: e.pos_grid as u32,
             dim: e.cls_token.last_dim() as u32,
-            blocks: e
-                .blocks
-                .iter()
-                .enumerate()
-                .map(|(i, b)| Block::new(cx, &format!("encoder.blocks.{i}"), b))
-                .collect::<Result<_, _>>()?,
-            norm: LayerNorm::new(gpu, "encoder.norm", &e.norm)?,
+            blocks: e.blocks.iter().map(|b| Block::new(cx, b)).collect::<Result<_, _>>()?,
+            norm: LayerNorm::new(gpu, &e.norm)?,
         })
     }
 

@@ -25,11 +25,8 @@ pub struct ResidualConvUnit {
 }
 
 impl ResidualConvUnit {
-    fn new(cx: &mut Context<'_, '_>, name: &str, u: &host::ResidualConvUnit) -> Result<Self, GpuError> {
-        Ok(ResidualConvUnit {
-            conv1: Conv::new(cx, &format!("{name}.conv1"), &u.conv1)?,
-            conv2: Conv::new(cx, &format!("{name}.conv2"), &u.conv2)?,
-        })
+    fn new(cx: &mut Context<'_, '_>, u: &host::ResidualConvUnit) -> Result<Self, GpuError> {
+        Ok(ResidualConvUnit { conv1: Conv::new(cx, &u.conv1)?, conv2: Conv::new(cx, &u.conv2)? })
     }
 
     pub fn forward(&self, cx: &mut Context<'_, '_>, x: &Maps) -> Result<Maps, GpuError> {
@@ -46,15 +43,11 @@ pub struct FusionBlock {
 }
 
 impl FusionBlock {
-    fn new(cx: &mut Context<'_, '_>, name: &str, f: &host::FeatureFusionBlock) -> Result<Self, GpuError> {
+    fn new(cx: &mut Context<'_, '_>, f: &host::FeatureFusionBlock) -> Result<Self, GpuError> {
         Ok(FusionBlock {
-            unit1: f
-                .res_conf_unit1
-                .as_ref()
-                .map(|u| ResidualConvUnit::new(cx, &format!("{name}.resConfUnit1"), u))
-                .transpose()?,
-            unit2: ResidualConvUnit::new(cx, &format!("{name}.resConfUnit2"), &f.res_conf_unit2)?,
-            out_conv: Conv::new(cx, &format!("{name}.out_conv"), &f.out_conv)?,
+            unit1: f.res_conf_unit1.as_ref().map(|u| ResidualConvUnit::new(cx, u)).transpose()?,
+            unit2: ResidualConvUnit::new(cx, &f.res_conf_unit2)?,
+            out_conv: Conv::new(cx, &f.out_conv)?,
         })
     }
 
@@ -123,28 +116,22 @@ impl Head {
         let mut resize_layers = Vec::new();
         let mut layer_rn = Vec::new();
         for i in 0..4 {
-            projects.push(Linear::pointwise(cx, &format!("head.projects.{i}"), &h.projects[i])?);
-            let name = format!("head.resize_layers.{i}");
+            projects.push(Linear::pointwise(cx, &h.projects[i])?);
             resize_layers.push(match &h.resize_layers[i] {
-                host::Resize::Up(t) => Resize::Up(ConvTranspose::new(cx, &name, t)?),
+                host::Resize::Up(t) => Resize::Up(ConvTranspose::new(cx, t)?),
                 host::Resize::Identity => Resize::Identity,
-                host::Resize::Down(c) => Resize::Down(Conv::new(cx, &name, c)?),
+                host::Resize::Down(c) => Resize::Down(Conv::new(cx, c)?),
             });
-            layer_rn.push(Conv::new(cx, &format!("head.scratch.layer{}_rn", i + 1), &h.layer_rn[i])?);
+            layer_rn.push(Conv::new(cx, &h.layer_rn[i])?);
         }
-        let refinenets = h
-            .refinenets
-            .iter()
-            .enumerate()
-            .map(|(i, f)| FusionBlock::new(cx, &format!("head.scratch.refinenet{}", i + 1), f))
-            .collect::<Result<_, _>>()?;
+        let refinenets = h.refinenets.iter().map(|f| FusionBlock::new(cx, f)).collect::<Result<_, _>>()?;
         Ok(Head {
-            norm: LayerNorm::new(cx.gpu, "head.norm", &h.norm)?,
+            norm: LayerNorm::new(cx.gpu, &h.norm)?,
             projects,
             resize_layers,
             layer_rn,
             refinenets,
-            proj: Conv::new(cx, "head.proj", &h.proj)?,
+            proj: Conv::new(cx, &h.proj)?,
             steps: h.steps,
         })
     }

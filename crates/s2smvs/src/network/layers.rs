@@ -100,7 +100,7 @@ impl Tokens {
     }
 
     /// Uploads host tokens `[B, N, C]`.
-    pub fn upload(gpu: &Gpu, name: &str, t: &host::Tensor) -> Result<Tokens, GpuError> {
+    pub fn upload(gpu: &Gpu, name: &str, t: &host::HostTensor) -> Result<Tokens, GpuError> {
         let [b, n, c] = t.dims();
         Ok(Tokens {
             tensor: gpu.upload(name, &t.data)?,
@@ -118,7 +118,7 @@ pub(crate) fn longest(chunks: &[Range<u32>]) -> u64 {
     chunks.first().map_or(0, |r| (r.end - r.start) as u64)
 }
 
-fn upload(gpu: &Gpu, name: &str, t: &host::Tensor) -> Result<Tensor, GpuError> {
+fn upload(gpu: &Gpu, name: &str, t: &host::HostTensor) -> Result<Tensor, GpuError> {
     gpu.upload(name, &t.data)
 }
 
@@ -160,9 +160,9 @@ pub struct Conv {
 }
 
 impl Conv {
-    pub fn new(cx: &mut Context<'_, '_>, name: &str, c: &host::Conv2d) -> Result<Conv, GpuError> {
+    pub fn new(cx: &mut Context<'_, '_>, c: &host::Conv2d) -> Result<Conv, GpuError> {
         let [cout, cin, kh, _]: [usize; 4] = c.weight.dims();
-        let (gpu, conv) = (cx.gpu, &cx.kernels.conv);
+        let (gpu, conv, name) = (cx.gpu, &cx.kernels.conv, &c.name);
         let weights =
             conv.conv2d_weights(gpu, cx.pass, name, &c.weight.data, cout as u32, cin as u32, kh as u32)?;
         let bias = c.bias.as_ref().map(|b| upload(gpu, &format!("{name}.bias"), b)).transpose()?;
@@ -216,12 +216,9 @@ pub struct ConvTranspose {
 }
 
 impl ConvTranspose {
-    pub fn new(
-        cx: &mut Context<'_, '_>,
-        name: &str,
-        c: &host::ConvTranspose2d,
-    ) -> Result<ConvTranspose, GpuError> {
+    pub fn new(cx: &mut Context<'_, '_>, c: &host::ConvTranspose2d) -> Result<ConvTranspose, GpuError> {
         let [cin, cout, kh, _]: [usize; 4] = c.weight.dims();
+        let name = &c.name;
         // As Conv::new: only the packed weights stay resident.
         let source = upload(cx.gpu, name, &c.weight)?;
         let conv = &cx.kernels.conv;
@@ -259,23 +256,23 @@ pub struct Linear {
 }
 
 impl Linear {
-    pub fn new(cx: &mut Context<'_, '_>, name: &str, l: &host::Linear) -> Result<Linear, GpuError> {
-        Self::part(cx, name, l, 0, 1)
+    pub fn new(cx: &mut Context<'_, '_>, l: &host::Linear) -> Result<Linear, GpuError> {
+        let bias = l.bias.as_ref().map(|b| b.data.as_slice());
+        Self::upload(cx, &l.name, &l.weight.data, bias, l.out_features(), l.in_features())
     }
 
-    /// Output rows `part` of `parts` equal parts of `l`: the q, k or v of a fused qkv.
+    /// Part `part` (named `what`) of `l`'s output rows in `parts` equal parts: the q, k
+    /// or v of a fused qkv.
     pub fn part(
         cx: &mut Context<'_, '_>,
-        name: &str,
         l: &host::Linear,
-        part: usize,
-        parts: usize,
+        (what, part, parts): (&str, usize, usize),
     ) -> Result<Linear, GpuError> {
         let (outputs, inputs) = (l.out_features() / parts, l.in_features());
         let rows = part * outputs..(part + 1) * outputs;
         let data = &l.weight.data[rows.start * inputs..rows.end * inputs];
         let bias = l.bias.as_ref().map(|b| &b.data[rows]);
-        Self::upload(cx, name, data, bias, outputs, inputs)
+        Self::upload(cx, &format!("{} ({what})", l.name), data, bias, outputs, inputs)
     }
 
     /// `weight` `[outputs, inputs]` (row-major) and its `bias`.
@@ -298,8 +295,9 @@ impl Linear {
 
     /// A 1x1 convolution as the Linear layer it is on token-major input: its weight
     /// `[Cout, Cin, 1, 1]` is a Linear weight `[Cout, Cin]` as it lies in memory.
-    pub fn pointwise(cx: &mut Context<'_, '_>, name: &str, c: &host::Conv2d) -> Result<Linear, GpuError> {
+    pub fn pointwise(cx: &mut Context<'_, '_>, c: &host::Conv2d) -> Result<Linear, GpuError> {
         let [outputs, inputs, kh, kw]: [usize; 4] = c.weight.dims();
+        let name = &c.name;
         assert!(kh == 1 && kw == 1 && c.stride == 1 && c.padding == 0, "{name}: not a 1x1 convolution");
         let bias = c.bias.as_ref().map(|b| b.data.as_slice());
         Self::upload(cx, name, &c.weight.data, bias, outputs, inputs)
@@ -308,8 +306,9 @@ impl Linear {
     /// A stride-p `p x p` convolution as the Linear layer it is on [`Layout::patchify`]'s
     /// rows: its weight `[Cout, Cin, p, p]` is a Linear weight `[Cout, Cin·p²]` as it lies
     /// in memory, here with zero columns up to the rows' whole vec4.
-    pub fn patchwise(cx: &mut Context<'_, '_>, name: &str, c: &host::Conv2d) -> Result<Linear, GpuError> {
+    pub fn patchwise(cx: &mut Context<'_, '_>, c: &host::Conv2d) -> Result<Linear, GpuError> {
         let [outputs, channels, kh, kw]: [usize; 4] = c.weight.dims();
+        let name = &c.name;
         assert!(kh == kw && c.stride == kh && c.padding == 0, "{name}: not a patch embed");
         let inputs = channels * kh * kw;
         let row = Layout::patch_row(channels as u32, kh as u32) as usize;
@@ -370,11 +369,8 @@ pub struct Mlp {
 }
 
 impl Mlp {
-    pub fn new(cx: &mut Context<'_, '_>, name: &str, m: &host::Mlp) -> Result<Mlp, GpuError> {
-        Ok(Mlp {
-            fc1: Linear::new(cx, &format!("{name}.fc1"), &m.fc1)?,
-            fc2: Linear::new(cx, &format!("{name}.fc2"), &m.fc2)?,
-        })
+    pub fn new(cx: &mut Context<'_, '_>, m: &host::Mlp) -> Result<Mlp, GpuError> {
+        Ok(Mlp { fc1: Linear::new(cx, &m.fc1)?, fc2: Linear::new(cx, &m.fc2)? })
     }
 }
 
@@ -386,10 +382,10 @@ pub struct LayerNorm {
 }
 
 impl LayerNorm {
-    pub fn new(gpu: &Gpu, name: &str, n: &host::LayerNorm) -> Result<LayerNorm, GpuError> {
+    pub fn new(gpu: &Gpu, n: &host::LayerNorm) -> Result<LayerNorm, GpuError> {
         Ok(LayerNorm {
-            weight: upload(gpu, &format!("{name}.weight"), &n.weight)?,
-            bias: upload(gpu, &format!("{name}.bias"), &n.bias)?,
+            weight: upload(gpu, &format!("{}.weight", n.name), &n.weight)?,
+            bias: upload(gpu, &format!("{}.bias", n.name), &n.bias)?,
             eps: n.eps,
         })
     }
@@ -436,13 +432,9 @@ pub struct PatchEmbed {
 }
 
 impl PatchEmbed {
-    pub fn new(cx: &mut Context<'_, '_>, name: &str, c: &host::Conv2d) -> Result<PatchEmbed, GpuError> {
+    pub fn new(cx: &mut Context<'_, '_>, c: &host::Conv2d) -> Result<PatchEmbed, GpuError> {
         let [_, channels, patch, _]: [usize; 4] = c.weight.dims();
-        Ok(PatchEmbed {
-            linear: Linear::patchwise(cx, name, c)?,
-            channels: channels as u32,
-            patch: patch as u32,
-        })
+        Ok(PatchEmbed { linear: Linear::patchwise(cx, c)?, channels: channels as u32, patch: patch as u32 })
     }
 
     /// The patch grid over an `h x w` input: sides past the last whole patch drop.

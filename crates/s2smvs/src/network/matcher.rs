@@ -12,11 +12,8 @@ pub struct BasicBlock {
 }
 
 impl BasicBlock {
-    fn new(cx: &mut Context<'_, '_>, name: &str, b: &host::BasicBlock) -> Result<BasicBlock, GpuError> {
-        Ok(BasicBlock {
-            conv1: Conv::new(cx, &format!("{name}.conv1"), &b.conv1)?,
-            conv2: Conv::new(cx, &format!("{name}.conv2"), &b.conv2)?,
-        })
+    fn new(cx: &mut Context<'_, '_>, b: &host::BasicBlock) -> Result<BasicBlock, GpuError> {
+        Ok(BasicBlock { conv1: Conv::new(cx, &b.conv1)?, conv2: Conv::new(cx, &b.conv2)? })
     }
 
     pub fn forward(&self, cx: &mut Context<'_, '_>, x: &Maps) -> Result<Maps, GpuError> {
@@ -32,13 +29,8 @@ pub struct Matcher {
 
 impl Matcher {
     pub fn new(cx: &mut Context<'_, '_>, m: &host::Matcher) -> Result<Matcher, GpuError> {
-        let layer1 = m
-            .layer1
-            .iter()
-            .enumerate()
-            .map(|(i, b)| BasicBlock::new(cx, &format!("matcher.layer1.{i}"), b))
-            .collect::<Result<_, GpuError>>()?;
-        Ok(Matcher { conv1: Conv::new(cx, "matcher.conv1", &m.conv1)?, layer1 })
+        let layer1 = m.layer1.iter().map(|b| BasicBlock::new(cx, b)).collect::<Result<_, GpuError>>()?;
+        Ok(Matcher { conv1: Conv::new(cx, &m.conv1)?, layer1 })
     }
 
     /// Elements of one view's largest activation for `height x width` images (what bounds

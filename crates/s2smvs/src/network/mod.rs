@@ -2,8 +2,9 @@
 //! `s2smvs_kernels::network` and the global cost volume of [`crate::cost_volume`].
 //!
 //! Weights are uploaded (and convolution weights packed) once, one struct per block of
-//! the host model (`s2smvs_network`), each with a forward that reads like the math and
-//! records into a [`Context`]. The modules follow MODEL.md §5: [`encoder`], [`matcher`]
+//! the host model (`s2smvs_network`), each built from its host struct (whose names label
+//! its buffers) and with a forward that reads like the math and records into a
+//! [`Context`]. The modules follow MODEL.md §5: [`encoder`], [`matcher`]
 //! (§3's features), [`tokens`] (ray and cost tokens), [`trunk`], [`head`], [`outputs`],
 //! on the [`layers`] and [`block`] they share. Data flow of [`NetworkGpu::forward`]
 //! (V views of H x W, patch grid h x w, N = h·w): images → normalise → encoder tokens
@@ -136,8 +137,8 @@ impl NetworkGpu {
                 Ok((
                     Encoder::new(cx, &m.encoder)?,
                     Matcher::new(cx, &m.matcher)?,
-                    TokenMerge::new(cx, ("ray_embed", &m.ray_embed), ("ray_merge", &m.ray_merge))?,
-                    TokenMerge::new(cx, ("cost_embed", &m.cost_embed), ("cost_merge", &m.cost_merge))?,
+                    TokenMerge::new(cx, &m.ray_embed, &m.ray_merge)?,
+                    TokenMerge::new(cx, &m.cost_embed, &m.cost_merge)?,
                     Trunk::new(cx, &m.trunk)?,
                     Head::new(cx, &m.head)?,
                 ))

@@ -14,16 +14,12 @@ pub struct TokenMerge {
 }
 
 impl TokenMerge {
-    /// `embed` (named `{embed}.proj`) and `merge` from the host model.
     pub fn new(
         cx: &mut Context<'_, '_>,
-        (embed_name, embed): (&str, &host::Conv2d),
-        (merge_name, merge): (&str, &host::Mlp),
+        embed: &host::Conv2d,
+        merge: &host::Mlp,
     ) -> Result<TokenMerge, GpuError> {
-        Ok(TokenMerge {
-            embed: PatchEmbed::new(cx, &format!("{embed_name}.proj"), embed)?,
-            merge: Mlp::new(cx, merge_name, merge)?,
-        })
+        Ok(TokenMerge { embed: PatchEmbed::new(cx, embed)?, merge: Mlp::new(cx, merge)? })
     }
 
     /// `merge(concat(tokens, embed(maps)))`: `[V, N, C]`.

@@ -25,12 +25,12 @@ impl Step {
 
     /// A step given as `concat(frame, global)` `[V, N, 2C]` (the reference's and
     /// PyTorch's layout), uploaded as its two halves.
-    pub fn upload(gpu: &Gpu, name: &str, t: &host::Tensor) -> Result<Step, GpuError> {
+    pub fn upload(gpu: &Gpu, name: &str, t: &host::HostTensor) -> Result<Step, GpuError> {
         let [v, n, c2] = t.dims();
         let half = |part: usize, what: &str| {
             let data =
                 t.data.chunks(c2).flat_map(|row| row[part * c2 / 2..(part + 1) * c2 / 2].to_vec()).collect();
-            Tokens::upload(gpu, &format!("{name} ({what})"), &host::Tensor::new([v, n, c2 / 2], data))
+            Tokens::upload(gpu, &format!("{name} ({what})"), &host::HostTensor::new([v, n, c2 / 2], data))
         };
         Ok(Step { frame: half(0, "frame")?, global: half(1, "global")? })
     }
@@ -52,11 +52,7 @@ pub struct Trunk {
 
 impl Trunk {
     pub fn new(cx: &mut Context<'_, '_>, t: &host::Trunk) -> Result<Trunk, GpuError> {
-        Ok(Trunk {
-            frame: Block::new(cx, "trunk.frame", &t.frame)?,
-            global: Block::new(cx, "trunk.global", &t.global)?,
-            steps: t.steps,
-        })
+        Ok(Trunk { frame: Block::new(cx, &t.frame)?, global: Block::new(cx, &t.global)?, steps: t.steps })
     }
 
     /// One step on `x` (the cost tokens, or the previous step's global output) into
