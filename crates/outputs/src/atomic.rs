@@ -65,6 +65,15 @@ impl OutputDir {
         }
     }
 
+    /// An existing output folder, as it is: for a process that writes its share of a run
+    /// into a folder another process created (see `s2smvs reconstruct --plan`).
+    pub fn open(root: &Path) -> Result<OutputDir, OutputError> {
+        if !root.is_dir() {
+            return Err(OutputError::refused(root, "the output folder does not exist or is not a folder"));
+        }
+        Ok(OutputDir { root: root.to_path_buf() })
+    }
+
     pub fn root(&self) -> &Path {
         &self.root
     }
@@ -105,6 +114,17 @@ fn temp_name(name: &std::ffi::OsStr, pid: u32) -> std::ffi::OsString {
     let mut temp = name.to_os_string();
     temp.push(format!(".tmp-{pid}"));
     temp
+}
+
+/// A temp path of this process beside `path` for a writer's own use (`NAME.TAG.tmp-PID`):
+/// the stale-file cleanup of [`OutputDir::create`] recognises it like the others.
+pub(crate) fn temp_path(path: &Path, tag: &str) -> Result<PathBuf, OutputError> {
+    let Some(name) = path.file_name() else {
+        return Err(OutputError::refused(path, "the path has no file name"));
+    };
+    let mut tagged = name.to_os_string();
+    tagged.push(format!(".{tag}"));
+    Ok(path.with_file_name(temp_name(&tagged, std::process::id())))
 }
 
 /// The writer's pid if `name` is one of our temp file names (`NAME.tmp-PID`).

@@ -4,14 +4,24 @@
 //! surface point, and pixels already merged into a point are not used as seeds again
 //! (COLMAP's fused-pixel masks), so each surface patch is emitted about once. Simpler than
 //! COLMAP: instead of a transitive traversal of the consistency graph, each seed is checked
-//! once against every other view (forward-backward), and normals are not compared (ours
-//! come from the depth maps themselves, so they carry no independent evidence).
+//! once against each of its view's neighbours (forward-backward), and normals are not
+//! compared (ours come from the depth maps themselves, so they carry no independent
+//! evidence).
+//!
+//! [`fuse_streaming`] holds only a bounded number of views at once: seeds are taken view
+//! by view in index order, a view's maps are loaded from a [`FusionSource`] when its own
+//! turn or a neighbour's comes and dropped once the cache ([`FusionGraph::cache_views`])
+//! needs the room (the view used farthest in the future goes first), and points go to a
+//! sink as they are made. What persists between views is one bit a pixel for each view
+//! that an earlier seed has reached but whose own turn has not come (its fused-pixel
+//! mask). [`fuse`] is the same on views in memory, each the neighbour of every other.
 
 use crate::colmap_dense::{normals_from_depth, normals_to_world};
 use crate::{OutputError, PlyPoint};
 use glam::{DMat3, DVec2, DVec3};
 use s2smvs_geometry::Camera;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::ops::Range;
 
 /// One view's inputs, at the camera's full resolution (`[H, W]` maps).
@@ -26,6 +36,32 @@ pub struct FusionView<'a> {
     pub colors: &'a [f32],
 }
 
+/// One view's maps as a [`FusionSource`] hands them over: [`FusionView`]'s, owned.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FusionMaps {
+    pub depth: Vec<f32>,
+    pub confidence: Vec<f32>,
+    pub colors: Vec<f32>,
+}
+
+/// Where [`fuse_streaming`] gets a view's maps when it needs them (possibly more than
+/// once, when the cache dropped them in between). Errors should name what was read.
+pub trait FusionSource: Sync {
+    fn load(&self, view: usize) -> Result<FusionMaps, OutputError>;
+}
+
+/// Which views fusion compares, and how many it may hold at once.
+#[derive(Debug, Clone, Copy)]
+pub struct FusionGraph<'a> {
+    /// Every view's camera, in the world frame shared by all views.
+    pub cameras: &'a [Camera],
+    /// `neighbours[v]`: the views a seed of `v` is checked against, ascending, without `v`.
+    pub neighbours: &'a [Vec<usize>],
+    /// Views whose maps may be held at once; raised to one more than the largest
+    /// neighbourhood where it is smaller, since a seed view needs all of its neighbours.
+    pub cache_views: usize,
+}
+
 /// Consistency thresholds.
 ///
 /// Defaults against COLMAP's `StereoFusionOptions`: `max_reprojection_px = 2.0` and
@@ -36,7 +72,8 @@ pub struct FusionView<'a> {
 /// most of the surface. `min_consistent_views = 2` (a seed plus two independent
 /// confirmations) is the smallest count that still rejects a depth confirmed by a single,
 /// possibly equally wrong, neighbour. `stride = 1` keeps full density.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct FusionParams {
     /// Other views (the seed's own view not counted) that must agree.
     pub min_consistent_views: usize,
@@ -55,7 +92,7 @@ impl Default for FusionParams {
 }
 
 /// What happened to the seeds of one view (or all views).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct FusionCounts {
     /// Seed pixels with a valid depth that no earlier view had already fused.
     pub candidates: usize,
@@ -83,21 +120,65 @@ pub struct Fused {
     pub total: FusionCounts,
 }
 
-/// A view's camera in the form the inner loop wants, and its world-frame normals.
-struct Prepared<'a> {
-    view: &'a FusionView<'a>,
+/// What [`fuse_streaming`] did, besides the points it handed to its sink.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FusionSummary {
+    pub per_view: Vec<FusionCounts>,
+    pub total: FusionCounts,
+    /// Views' maps loaded from the source: the number of views when none had to be
+    /// loaded twice.
+    pub loads: usize,
+    /// The most views' maps held at once.
+    pub peak_views: usize,
+}
+
+/// A view's camera in the form the inner loop wants, its maps and its world-frame normals.
+struct Prepared {
+    camera: Camera,
     rotation: DMat3,
     translation: DVec3,
     centre: DVec3,
     ray_matrix: DMat3,
     width: usize,
     height: usize,
+    maps: FusionMaps,
     normals: Vec<[f32; 3]>,
 }
 
-impl Prepared<'_> {
+impl Prepared {
+    fn new(view: usize, camera: Camera, maps: FusionMaps) -> Result<Prepared, OutputError> {
+        let pixels = camera.width as usize * camera.height as usize;
+        let sizes = [
+            (maps.depth.len(), 1, "depth"),
+            (maps.confidence.len(), 1, "confidence"),
+            (maps.colors.len(), 3, "colors"),
+        ];
+        for (len, per_pixel, name) in sizes {
+            if len != per_pixel * pixels {
+                return Err(OutputError::input(format!(
+                    "fusion view {view}: {name} has {len} values, the {}x{} camera needs {}",
+                    camera.width,
+                    camera.height,
+                    per_pixel * pixels
+                )));
+            }
+        }
+        let normals = normals_to_world(&camera, &normals_from_depth(&camera, &maps.depth));
+        Ok(Prepared {
+            camera,
+            rotation: camera.rotation,
+            translation: camera.translation,
+            centre: camera.centre(),
+            ray_matrix: camera.ray_matrix(),
+            width: camera.width as usize,
+            height: camera.height as usize,
+            maps,
+            normals,
+        })
+    }
+
     fn depth_at(&self, index: usize) -> Option<f64> {
-        let d = self.view.depth[index];
+        let d = self.maps.depth[index];
         (d.is_finite() && d > 0.0).then_some(d as f64)
     }
 
@@ -108,18 +189,36 @@ impl Prepared<'_> {
     /// The camera-frame point and its continuous image position, if in front.
     fn project(&self, world: DVec3) -> Option<(DVec3, DVec2)> {
         let cam = self.rotation * world + self.translation;
-        (cam.z > 0.0).then(|| (cam, self.view.camera.camera_to_image(cam)))
+        (cam.z > 0.0).then(|| (cam, self.camera.camera_to_image(cam)))
     }
 
     fn color(&self, index: usize) -> DVec3 {
         let plane = self.width * self.height;
-        let c = self.view.colors;
+        let c = &self.maps.colors;
         DVec3::new(c[index] as f64, c[plane + index] as f64, c[2 * plane + index] as f64)
     }
 
     fn normal(&self, index: usize) -> DVec3 {
         let n = self.normals[index];
         DVec3::new(n[0] as f64, n[1] as f64, n[2] as f64)
+    }
+}
+
+/// One bit a pixel: the pixels of a view that an earlier view's point absorbed.
+#[derive(Clone)]
+struct PixelMask(Vec<u64>);
+
+impl PixelMask {
+    fn new(pixels: usize) -> PixelMask {
+        PixelMask(vec![0; pixels.div_ceil(64)])
+    }
+
+    fn get(&self, pixel: usize) -> bool {
+        self.0[pixel / 64] >> (pixel % 64) & 1 == 1
+    }
+
+    fn set(&mut self, pixel: usize) {
+        self.0[pixel / 64] |= 1 << (pixel % 64);
     }
 }
 
@@ -138,7 +237,7 @@ impl Merge {
         self.position += position;
         self.color += view.color(index);
         self.normal += view.normal(index);
-        self.confidence += view.view.confidence[index] as f64;
+        self.confidence += view.maps.confidence[index] as f64;
         self.pixels += 1;
     }
 
@@ -166,37 +265,117 @@ struct RowsResult {
     counts: FusionCounts,
 }
 
-/// Fuses the views into one cloud. Views are processed in order; a pixel absorbed into an
-/// earlier view's point is not a seed again, but still confirms later seeds (its depth is
-/// still evidence). Refuses inconsistent inputs rather than guessing.
+/// Fuses views held in memory into one cloud, every view the neighbour of every other.
+/// Views are processed in order; a pixel absorbed into an earlier view's point is not a
+/// seed again, but still confirms later seeds (its depth is still evidence). Refuses
+/// inconsistent inputs rather than guessing.
 pub fn fuse(views: &[FusionView], params: &FusionParams) -> Result<Fused, OutputError> {
-    validate(views, params)?;
-    let prepared: Vec<Prepared> =
-        parallel_ranges(views.len(), |range| range.map(|i| prepare(&views[i])).collect());
-    let mut fused: Vec<Vec<bool>> = prepared.iter().map(|p| vec![false; p.width * p.height]).collect();
+    struct InMemory<'a>(&'a [FusionView<'a>]);
+    impl FusionSource for InMemory<'_> {
+        fn load(&self, view: usize) -> Result<FusionMaps, OutputError> {
+            let v = &self.0[view];
+            Ok(FusionMaps {
+                depth: v.depth.to_vec(),
+                confidence: v.confidence.to_vec(),
+                colors: v.colors.to_vec(),
+            })
+        }
+    }
+    let cameras: Vec<Camera> = views.iter().map(|v| v.camera).collect();
+    let neighbours: Vec<Vec<usize>> =
+        (0..views.len()).map(|v| (0..views.len()).filter(|&j| j != v).collect()).collect();
+    let graph = FusionGraph { cameras: &cameras, neighbours: &neighbours, cache_views: views.len() };
     let mut points = Vec::new();
-    let mut per_view = Vec::with_capacity(views.len());
-    for seed_view in 0..prepared.len() {
-        let mask = &fused[seed_view];
-        let rows = prepared[seed_view].height;
-        let blocks =
-            parallel_ranges(rows, |range| vec![fuse_rows(&prepared, seed_view, mask, range, params)]);
+    let summary = fuse_streaming(&graph, &InMemory(views), params, &mut |block| {
+        points.extend_from_slice(block);
+        Ok(())
+    })?;
+    Ok(Fused { points, per_view: summary.per_view, total: summary.total })
+}
+
+/// Fuses the views of `graph` with maps from `source`, handing the points to `sink` in
+/// order as they are made (see the module doc). The points, their order and the counts
+/// depend only on the maps, the graph's cameras and neighbours and `params`: not on the
+/// cache size, nor on the core count.
+pub fn fuse_streaming(
+    graph: &FusionGraph,
+    source: &dyn FusionSource,
+    params: &FusionParams,
+    sink: &mut dyn FnMut(&[PlyPoint]) -> Result<(), OutputError>,
+) -> Result<FusionSummary, OutputError> {
+    validate(graph, params)?;
+    let n = graph.cameras.len();
+    // uses[v]: the seed views whose turn needs v's maps, ascending.
+    let mut uses: Vec<Vec<usize>> = vec![Vec::new(); n];
+    for (seed, neighbours) in graph.neighbours.iter().enumerate() {
+        uses[seed].push(seed);
+        neighbours.iter().for_each(|&j| uses[j].push(seed));
+    }
+    uses.iter_mut().for_each(|u| u.sort_unstable());
+    let next_use = |view: usize, after: usize| -> Option<usize> {
+        let u = &uses[view];
+        u.get(u.partition_point(|&s| s <= after)).copied()
+    };
+    let largest = graph.neighbours.iter().map(Vec::len).max().unwrap_or(0);
+    let capacity = graph.cache_views.max(largest + 1);
+
+    let mut cache: BTreeMap<usize, Prepared> = BTreeMap::new();
+    let mut pending: BTreeMap<usize, PixelMask> = BTreeMap::new();
+    let (mut loads, mut peak_views) = (0, 0);
+    let mut per_view = Vec::with_capacity(n);
+    for seed in 0..n {
+        let needed: Vec<usize> =
+            std::iter::once(seed).chain(graph.neighbours[seed].iter().copied()).collect();
+        let missing: Vec<usize> = needed.iter().copied().filter(|v| !cache.contains_key(v)).collect();
+        // Room first: drop the views used farthest ahead (never again counts as farthest).
+        while cache.len() + missing.len() > capacity {
+            let victim = cache
+                .keys()
+                .copied()
+                .filter(|v| !needed.contains(v))
+                .max_by_key(|&v| (next_use(v, seed).unwrap_or(usize::MAX), v))
+                .expect("the capacity holds every needed view");
+            cache.remove(&victim);
+        }
+        let loaded = parallel_ranges(missing.len(), |range| {
+            range.map(|i| (missing[i], load(graph, source, missing[i]))).collect()
+        });
+        for (view, prepared) in loaded {
+            cache.insert(view, prepared?);
+            loads += 1;
+        }
+        peak_views = peak_views.max(cache.len());
+
+        let mask = pending.remove(&seed).unwrap_or_else(|| PixelMask::new(cache[&seed].maps.depth.len()));
+        let seed_view = &cache[&seed];
+        let others: Vec<(usize, &Prepared)> =
+            graph.neighbours[seed].iter().map(|&j| (j, &cache[&j])).collect();
+        let blocks = parallel_ranges(seed_view.height, |range| {
+            vec![fuse_rows(seed_view, &others, &mask, range, params)]
+        });
         let mut counts = FusionCounts::default();
         for block in blocks {
-            points.extend(block.points);
+            sink(&block.points)?;
             counts.add(&block.counts);
-            for (view, pixel) in block.absorbed {
-                fused[view][pixel] = true;
+            // Only views whose turn is still to come read their mask.
+            for (view, pixel) in block.absorbed.into_iter().filter(|(view, _)| *view > seed) {
+                let pixels = cache[&view].maps.depth.len();
+                pending.entry(view).or_insert_with(|| PixelMask::new(pixels)).set(pixel);
             }
         }
         per_view.push(counts);
+        cache.retain(|&v, _| next_use(v, seed).is_some());
     }
     let mut total = FusionCounts::default();
     per_view.iter().for_each(|c| total.add(c));
-    Ok(Fused { points, per_view, total })
+    Ok(FusionSummary { per_view, total, loads, peak_views })
 }
 
-fn validate(views: &[FusionView], params: &FusionParams) -> Result<(), OutputError> {
+fn load(graph: &FusionGraph, source: &dyn FusionSource, view: usize) -> Result<Prepared, OutputError> {
+    Prepared::new(view, graph.cameras[view], source.load(view)?)
+}
+
+fn validate(graph: &FusionGraph, params: &FusionParams) -> Result<(), OutputError> {
     if params.stride == 0 {
         return Err(OutputError::input("fusion stride must be at least 1"));
     }
@@ -204,65 +383,48 @@ fn validate(views: &[FusionView], params: &FusionParams) -> Result<(), OutputErr
     if !positive(params.max_reprojection_px) || !positive(params.max_relative_depth) {
         return Err(OutputError::input("fusion tolerances must be positive and finite"));
     }
-    if views.len() <= params.min_consistent_views {
+    let n = graph.cameras.len();
+    if n <= params.min_consistent_views {
         return Err(OutputError::input(format!(
-            "fusion needs more than min_consistent_views = {} views, got {}",
+            "fusion needs more than min_consistent_views = {} views, got {n}",
             params.min_consistent_views,
-            views.len()
         )));
     }
-    for (i, v) in views.iter().enumerate() {
-        v.camera.validate(i).map_err(|e| OutputError::input(format!("fusion: {e}")))?;
-        let pixels = v.camera.width as usize * v.camera.height as usize;
-        let sizes = [
-            (v.depth.len(), 1, "depth"),
-            (v.confidence.len(), 1, "confidence"),
-            (v.colors.len(), 3, "colors"),
-        ];
-        for (len, per_pixel, name) in sizes {
-            if len != per_pixel * pixels {
-                return Err(OutputError::input(format!(
-                    "fusion view {i}: {name} has {len} values, the {}x{} camera needs {}",
-                    v.camera.width,
-                    v.camera.height,
-                    per_pixel * pixels
-                )));
-            }
+    if graph.neighbours.len() != n {
+        return Err(OutputError::input(format!(
+            "fusion: {} neighbour lists for {n} views",
+            graph.neighbours.len()
+        )));
+    }
+    for (i, c) in graph.cameras.iter().enumerate() {
+        c.validate(i).map_err(|e| OutputError::input(format!("fusion: {e}")))?;
+    }
+    for (i, list) in graph.neighbours.iter().enumerate() {
+        let ascending = list.windows(2).all(|w| w[0] < w[1]);
+        if !ascending || list.iter().any(|&j| j >= n || j == i) {
+            return Err(OutputError::input(format!(
+                "fusion view {i}: neighbours {list:?} are not ascending views other than {i} below {n}"
+            )));
         }
     }
     Ok(())
 }
 
-fn prepare<'a>(view: &'a FusionView<'a>) -> Prepared<'a> {
-    let camera = &view.camera;
-    Prepared {
-        view,
-        rotation: camera.rotation,
-        translation: camera.translation,
-        centre: camera.centre(),
-        ray_matrix: camera.ray_matrix(),
-        width: camera.width as usize,
-        height: camera.height as usize,
-        normals: normals_to_world(camera, &normals_from_depth(camera, view.depth)),
-    }
-}
-
 fn fuse_rows(
-    views: &[Prepared],
-    seed_view: usize,
-    fused: &[bool],
+    seed: &Prepared,
+    others: &[(usize, &Prepared)],
+    fused: &PixelMask,
     rows: Range<usize>,
     params: &FusionParams,
 ) -> RowsResult {
-    let seed = &views[seed_view];
     let stride = params.stride as usize;
     let mut out = RowsResult::default();
-    let mut absorbed = Vec::with_capacity(views.len());
+    let mut absorbed = Vec::with_capacity(others.len());
     for y in rows.filter(|y| y % stride == 0) {
         for x in (0..seed.width).step_by(stride) {
             let index = y * seed.width + x;
             let Some(depth) = seed.depth_at(index) else { continue };
-            if fused[index] {
+            if fused.get(index) {
                 out.counts.already_fused += 1;
                 continue;
             }
@@ -272,7 +434,7 @@ fn fuse_rows(
             merge.add(seed, index, position);
             absorbed.clear();
             let centre = DVec2::new(x as f64 + 0.5, y as f64 + 0.5);
-            for (other_index, other) in views.iter().enumerate().filter(|(j, _)| *j != seed_view) {
+            for &(other_index, other) in others {
                 if let Some((pixel, point)) = confirm(seed, other, position, centre, params) {
                     merge.add(other, pixel, point);
                     absorbed.push((other_index, pixel));
@@ -453,5 +615,106 @@ mod tests {
         assert!(fuse(&v, &FusionParams { stride: 0, ..FusionParams::default() }).is_err());
         v[2].colors = &maps[2].colors[1..];
         assert!(fuse(&v, &FusionParams::default()).unwrap_err().to_string().contains("view 2: colors"));
+    }
+
+    /// Six views along a line, each the neighbour of the two on either side, served from
+    /// memory while counting loads.
+    struct Counting<'a> {
+        maps: &'a [Maps],
+        loads: std::sync::atomic::AtomicUsize,
+    }
+
+    impl FusionSource for Counting<'_> {
+        fn load(&self, view: usize) -> Result<FusionMaps, OutputError> {
+            self.loads.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let m = &self.maps[view];
+            Ok(FusionMaps {
+                depth: m.depth.clone(),
+                confidence: m.confidence.clone(),
+                colors: m.colors.clone(),
+            })
+        }
+    }
+
+    fn line() -> (Vec<Maps>, Vec<Vec<usize>>) {
+        let maps: Vec<Maps> = (0..6)
+            .map(|i| {
+                let x = -0.75 + 0.3 * i as f64;
+                render(look_at(DVec3::new(x, 0.1, 0.0), DVec3::new(x, 0.0, 5.0)))
+            })
+            .collect();
+        let neighbours = (0..6usize)
+            .map(|v| (v.saturating_sub(2)..(v + 3).min(6)).filter(|&j| j != v).collect())
+            .collect();
+        (maps, neighbours)
+    }
+
+    fn stream(
+        maps: &[Maps],
+        neighbours: &[Vec<usize>],
+        cache_views: usize,
+    ) -> (Vec<PlyPoint>, FusionSummary, usize) {
+        let cameras: Vec<Camera> = maps.iter().map(|m| m.camera).collect();
+        let source = Counting { maps, loads: Default::default() };
+        let graph = FusionGraph { cameras: &cameras, neighbours, cache_views };
+        let mut points = Vec::new();
+        let summary = fuse_streaming(&graph, &source, &FusionParams::default(), &mut |p| {
+            points.extend_from_slice(p);
+            Ok(())
+        })
+        .unwrap();
+        (points, summary, source.loads.into_inner())
+    }
+
+    #[test]
+    fn streaming_holds_a_bounded_window_and_its_result_does_not_depend_on_it() {
+        let (maps, neighbours) = line();
+        let (all, all_summary, all_loads) = stream(&maps, &neighbours, 6);
+        assert_eq!((all_loads, all_summary.loads), (6, 6), "a cache of every view loads each once");
+        // A view and its 4 neighbours are the least a seed needs; asking for less gets that.
+        for cache in [0, 5, 6] {
+            let (points, summary, loads) = stream(&maps, &neighbours, cache);
+            assert_eq!(points, all, "cache {cache}");
+            assert_eq!(summary.per_view, all_summary.per_view);
+            assert!(summary.peak_views <= cache.max(5), "{summary:?}");
+            assert_eq!(loads, summary.loads);
+        }
+        // Each view is used by the seeds within 2 of it, in order: a window of 5 never reloads.
+        assert_eq!(stream(&maps, &neighbours, 5).2, 6);
+        assert!(all.iter().all(on_plane) && all.len() > (W * H) as usize);
+        // Neighbours are the only views compared: without them, nothing is confirmed.
+        let lonely: Vec<Vec<usize>> = (0..6).map(|v| vec![(v + 3) % 6]).collect();
+        let (points, summary, _) = stream(&maps, &lonely, 2);
+        assert!(points.len() < all.len() / 4, "{} of {}", points.len(), all.len());
+        assert_eq!(summary.total.kept, 0, "one neighbour cannot give two confirmations");
+    }
+
+    #[test]
+    fn streaming_refuses_bad_neighbour_lists_and_passes_on_source_errors() {
+        let (maps, _) = line();
+        let cameras: Vec<Camera> = maps.iter().map(|m| m.camera).collect();
+        let params = FusionParams::default();
+        let source = Counting { maps: &maps, loads: Default::default() };
+        let mut sink = |_: &[PlyPoint]| Ok(());
+        for (bad, says) in [
+            (vec![vec![1, 2]; 5], "5 neighbour lists for 6 views"),
+            ((0..6).map(|v| vec![v]).collect(), "view 0: neighbours [0]"),
+            ((0..6).map(|v| vec![(v + 2) % 6, (v + 1) % 6]).collect(), "not ascending"),
+            ((0..6).map(|_| vec![6]).collect(), "below 6"),
+        ] {
+            let graph = FusionGraph { cameras: &cameras, neighbours: &bad, cache_views: 6 };
+            let e = fuse_streaming(&graph, &source, &params, &mut sink).unwrap_err().to_string();
+            assert!(e.contains(says), "{e}");
+        }
+        struct Failing;
+        impl FusionSource for Failing {
+            fn load(&self, view: usize) -> Result<FusionMaps, OutputError> {
+                Err(OutputError::format(format!("fusion/{view}.npy"), "truncated"))
+            }
+        }
+        let all: Vec<Vec<usize>> = (0..6).map(|v| (0..6).filter(|&j| j != v).collect()).collect();
+        let graph = FusionGraph { cameras: &cameras, neighbours: &all, cache_views: 6 };
+        let e = fuse_streaming(&graph, &Failing, &params, &mut sink).unwrap_err().to_string();
+        assert!(e.contains(".npy: truncated"), "{e}");
     }
 }

@@ -27,9 +27,12 @@ pub use atomic::{write_atomic, write_atomic_with, OutputDir};
 pub use colmap_dense::{normals_from_depth, normals_to_world};
 pub use depth_vis::depth_to_turbo_png;
 pub use error::OutputError;
-pub use fusion::{fuse, Fused, FusionCounts, FusionParams, FusionView};
+pub use fusion::{
+    fuse, fuse_streaming, Fused, FusionCounts, FusionGraph, FusionMaps, FusionParams, FusionSource,
+    FusionSummary, FusionView,
+};
 pub use metrics::{ause, evaluate, format_table, EvalView, Metrics};
-pub use ply::{read_ply, write_ply, PlyPoint};
+pub use ply::{read_ply, write_ply, PlyPoint, PlyStream};
 
 #[cfg(test)]
 mod test_util;

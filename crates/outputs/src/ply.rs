@@ -4,9 +4,11 @@
 //! CloudCompare and Open3D read colours and normals by their conventional names, and
 //! `confidence` rides along as an extra scalar field.
 
+use crate::atomic::temp_path;
 use crate::{write_atomic_with, OutputError};
-use std::io::Write;
-use std::path::Path;
+use std::fs::File;
+use std::io::{self, BufWriter, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PlyPoint {
@@ -29,21 +31,79 @@ fn header(count: usize) -> String {
     format!("ply\n{FORMAT_LINE}\nelement vertex {count}\n{HEADER_PROPERTIES}{END}")
 }
 
+fn record(p: &PlyPoint) -> [u8; RECORD] {
+    let mut record = [0u8; RECORD];
+    let floats = p.position.iter().chain(&p.normal).chain([&p.confidence]);
+    let offsets = [0, 4, 8, 15, 19, 23, 27];
+    for (&offset, v) in offsets.iter().zip(floats) {
+        record[offset..offset + 4].copy_from_slice(&v.to_le_bytes());
+    }
+    record[12..15].copy_from_slice(&p.color);
+    record
+}
+
 pub fn write_ply(path: &Path, points: &[PlyPoint]) -> Result<(), OutputError> {
     write_atomic_with(path, |w| {
         w.write_all(header(points.len()).as_bytes())?;
-        for p in points {
-            let mut record = [0u8; RECORD];
-            let floats = p.position.iter().chain(&p.normal).chain([&p.confidence]);
-            let offsets = [0, 4, 8, 15, 19, 23, 27];
-            for (&offset, v) in offsets.iter().zip(floats) {
-                record[offset..offset + 4].copy_from_slice(&v.to_le_bytes());
-            }
-            record[12..15].copy_from_slice(&p.color);
-            w.write_all(&record)?;
-        }
-        Ok(())
+        points.iter().try_for_each(|p| w.write_all(&record(p)))
     })
+}
+
+/// A cloud written as it grows, for clouds that need not fit in memory. The header
+/// declares the vertex count, which is known only at the end, so the records go to a temp
+/// file beside the target (`NAME.body.tmp-PID`, a temp name of [`crate::atomic`]) and
+/// [`PlyStream::finish`] writes header and records to `path` atomically, as
+/// [`write_ply`] would have, then removes the temp file. Dropped unfinished, it removes
+/// the temp file and leaves `path` as it was.
+pub struct PlyStream {
+    path: PathBuf,
+    body_path: PathBuf,
+    body: Option<BufWriter<File>>,
+    count: usize,
+}
+
+impl PlyStream {
+    pub fn create(path: &Path) -> Result<PlyStream, OutputError> {
+        let body_path = temp_path(path, "body")?;
+        let file = File::options()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .open(&body_path)
+            .map_err(|e| OutputError::io(&body_path, e))?;
+        Ok(PlyStream { path: path.to_path_buf(), body_path, body: Some(BufWriter::new(file)), count: 0 })
+    }
+
+    pub fn write(&mut self, points: &[PlyPoint]) -> Result<(), OutputError> {
+        let body = self.body.as_mut().expect("only finish takes the body");
+        points
+            .iter()
+            .try_for_each(|p| body.write_all(&record(p)))
+            .map_err(|e| OutputError::io(&self.body_path, e))?;
+        self.count += points.len();
+        Ok(())
+    }
+
+    /// Writes the cloud to its path; returns the number of points.
+    pub fn finish(mut self) -> Result<usize, OutputError> {
+        let body = self.body.take().expect("finish runs once");
+        let mut file = body.into_inner().map_err(|e| OutputError::io(&self.body_path, e.into_error()))?;
+        file.seek(SeekFrom::Start(0)).map_err(|e| OutputError::io(&self.body_path, e))?;
+        let count = self.count;
+        write_atomic_with(&self.path, |w| {
+            w.write_all(header(count).as_bytes())?;
+            io::copy(&mut file, w).map(drop)
+        })?;
+        Ok(count)
+    }
+}
+
+impl Drop for PlyStream {
+    fn drop(&mut self) {
+        self.body.take();
+        let _ = std::fs::remove_file(&self.body_path);
+    }
 }
 
 /// Reads a cloud written by [`write_ply`]: exactly its format and properties (`comment`
@@ -164,5 +224,25 @@ mod tests {
             let err = read_ply(&path).unwrap_err().to_string();
             assert!(err.contains("cloud.ply") && err.contains(reason), "{err}");
         }
+    }
+
+    #[test]
+    fn a_stream_writes_what_write_ply_writes_and_cleans_up() {
+        let tmp = TempDir::new("ply-stream");
+        let (whole, streamed) = (tmp.join("whole.ply"), tmp.join("streamed.ply"));
+        write_ply(&whole, &points()).unwrap();
+        let mut stream = PlyStream::create(&streamed).unwrap();
+        stream.write(&points()[..2]).unwrap();
+        stream.write(&[]).unwrap();
+        stream.write(&points()[2..]).unwrap();
+        assert!(!streamed.exists(), "the cloud appears only when it is complete");
+        assert_eq!(stream.finish().unwrap(), 5);
+        assert_eq!(std::fs::read(&streamed).unwrap(), std::fs::read(&whole).unwrap());
+        // An abandoned stream leaves the earlier cloud and no temp file.
+        let mut abandoned = PlyStream::create(&streamed).unwrap();
+        abandoned.write(&points()).unwrap();
+        drop(abandoned);
+        assert_eq!(std::fs::read(&streamed).unwrap(), std::fs::read(&whole).unwrap());
+        assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 2);
     }
 }
