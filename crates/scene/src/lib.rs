@@ -114,7 +114,8 @@ pub fn render(spec: &SceneSpec) -> SyntheticScene {
                 view(i, camera, render::render_view(&world, camera, &render::Exposure::NONE, threads))
             })
             .collect();
-        let points = render::sparse_points(&world, &cameras, key);
+        let points =
+            render::sparse_points(&world, &cameras, key, render::SPARSE_SAMPLES.div_ceil(cameras.len()));
         return SyntheticScene { spec: *spec, views, points };
     }
 
@@ -145,6 +146,33 @@ pub fn render(spec: &SceneSpec) -> SyntheticScene {
     let scores: Vec<Vec<f32>> = views.iter().map(|v| render::corner_scores(v.image.as_raw(), w, h)).collect();
     let images: Vec<&[u8]> = views.iter().map(|v| v.image.as_raw().as_slice()).collect();
     let points = render::detected_points(&world, &cameras, &images, &scores);
+    SyntheticScene { spec: *spec, views, points }
+}
+
+/// The demo's room (seed `spec.seed`; `spec.family` is not used) seen from `spec.views`
+/// cameras along a long sideways path (each view overlaps about ten neighbours and none
+/// of the far ones), for runs whose size should not matter: the sparse cloud has points
+/// under every view, so every chunk gets its range from them.
+///
+/// # Panics
+/// As [`render`].
+pub fn render_along_path(spec: &SceneSpec) -> SyntheticScene {
+    assert!(spec.views >= 1 && spec.width > 0 && spec.height > 0, "degenerate scene spec {spec:?}");
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let key = noise::seed_key(spec.seed);
+    let world = world::World::build(key);
+    let cameras = rig::path_cameras(spec.views, spec.width, spec.height);
+    let views = cameras
+        .iter()
+        .enumerate()
+        .map(|(i, camera)| {
+            let (rgb, depth) = render::render_view(&world, camera, &render::Exposure::NONE, threads);
+            let image = image::RgbImage::from_raw(spec.width, spec.height, rgb)
+                .expect("render_view returns width * height * 3 bytes");
+            SyntheticView { name: format!("view_{i:03}.png"), camera: *camera, image, depth }
+        })
+        .collect();
+    let points = render::sparse_points(&world, &cameras, key, render::PATH_SPARSE_SAMPLES_PER_VIEW);
     SyntheticScene { spec: *spec, views, points }
 }
 

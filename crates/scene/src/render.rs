@@ -14,7 +14,9 @@ use std::sync::Mutex;
 const SAMPLES: [(f64, f64); 4] = [(-0.125, -0.375), (0.375, -0.125), (0.125, 0.375), (-0.375, 0.125)];
 
 /// The sparse cloud aims at about this many sampled points before the visibility filter.
-const SPARSE_SAMPLES: usize = 1200;
+pub(crate) const SPARSE_SAMPLES: usize = 1200;
+/// Along a path, the cloud grows with the views instead.
+pub(crate) const PATH_SPARSE_SAMPLES_PER_VIEW: usize = 120;
 
 /// Relative slack with which a re-cast ray still counts as reaching a sampled point:
 /// far above rounding (1e-15), far below any gap between surfaces.
@@ -132,16 +134,17 @@ fn sees(world: &World, camera: &Camera, point: DVec3) -> bool {
         && world.cast(centre, point - centre).is_some_and(|hit| hit.t > 1.0 - VISIBILITY_SLACK)
 }
 
-/// Surface points under a jittered pixel grid of every view, each with its colour and
-/// the views that see it; points seen by fewer than two views carry no triangulation
-/// and are dropped, as a structure-from-motion model would.
+/// Surface points under a jittered pixel grid of about `per_view` points in every view,
+/// each with its colour and the views that see it; points seen by fewer than two views
+/// carry no triangulation and are dropped, as a structure-from-motion model would.
 pub(crate) fn sparse_points(
     world: &World,
     cameras: &[Camera],
     seed_key: u32,
+    per_view: usize,
 ) -> Vec<(DVec3, [u8; 3], Vec<usize>)> {
     let mut jitter = Stream::new(derive(seed_key, 3));
-    let per_view = SPARSE_SAMPLES.div_ceil(cameras.len()) as f64;
+    let per_view = per_view as f64;
     let mut points = Vec::new();
     for camera in cameras {
         let (w, h, centre) = (camera.width as f64, camera.height as f64, camera.centre());

@@ -4,7 +4,7 @@
 //! would. The generated families place views by [`Rig`] around any [`Stage`].
 
 use crate::noise::Stream;
-use crate::world::Stage;
+use crate::world::{Stage, BACK_WALL_Z};
 use glam::{DMat3, DVec3};
 use s2smvs_geometry::{Camera, Intrinsics};
 use std::f64::consts::TAU;
@@ -210,6 +210,33 @@ pub(crate) fn rig_cameras(
     }
 }
 
+/// Along a long path: the cameras walk sideways (+x) past the demo's room, `PATH_STEP`
+/// apart, about `PATH_DISTANCE` in front of the back wall, looking at it and down at the
+/// floor with slow swings of height, distance and heading, so that each view overlaps
+/// its ten or so nearest and none of the far ones. Beyond the furniture the path sees the
+/// wall and the floor (unbounded and textured everywhere).
+pub(crate) fn path_cameras(views: usize, width: u32, height: u32) -> Vec<Camera> {
+    let k = intrinsics(FOCAL_PER_WIDTH, width, height);
+    (0..views)
+        .map(|i| {
+            let t = i as f64;
+            let eye = DVec3::new(
+                PATH_START_X + PATH_STEP * t,
+                1.5 + 0.15 * (0.41 * t).sin(),
+                BACK_WALL_Z + PATH_DISTANCE + 0.25 * (0.17 * t).sin(),
+            );
+            // At the wall, below eye height, a little ahead or behind along the path.
+            let target = DVec3::new(eye.x + 0.6 * (0.13 * t).sin(), 0.7, BACK_WALL_Z);
+            look_at(eye, target, roll(i), k, width, height)
+        })
+        .collect()
+}
+
+/// Where the path starts: in front of the furniture, right of the left wall.
+const PATH_START_X: f64 = -1.2;
+/// Between neighbouring views: 5% of the distance to the wall.
+const PATH_STEP: f64 = 0.25;
+const PATH_DISTANCE: f64 = 5.0;
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -231,5 +258,24 @@ mod tests {
                 assert!(i == 0 || (0.05..=0.15).contains(&baseline), "view {i}: baseline {baseline}");
             }
         }
+    }
+
+    #[test]
+    fn the_path_is_long_and_each_view_sees_its_neighbours_only() {
+        let cams = path_cameras(40, 112, 84);
+        for (i, c) in cams.iter().enumerate() {
+            c.validate(i).unwrap();
+        }
+        // The wall point in the middle of view 0 is seen by the views near it, not by far ones.
+        let c0 = &cams[0];
+        let ray = c0.ray(DVec2::new(56.0, 42.0));
+        let t = (BACK_WALL_Z - c0.centre().z) / ray.z;
+        let point = c0.centre() + t * ray;
+        let sees = |c: &Camera| {
+            let q = c.camera_to_image(c.world_to_camera(point));
+            q.x >= 0.0 && q.x < 112.0 && q.y >= 0.0 && q.y < 84.0
+        };
+        assert!(cams[1..6].iter().all(sees));
+        assert!(!cams[30..].iter().any(sees));
     }
 }
