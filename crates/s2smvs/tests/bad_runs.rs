@@ -323,34 +323,6 @@ fn a_lost_device_is_a_typed_error() {
     assert!(!out.exists());
 }
 
-/// Every file of a run and its bytes, with report.json's wall-clock fields dropped
-/// (`tool::report` names them: `timings`, `*_seconds`, `stages`).
-fn run_files(out: &Path) -> Vec<(PathBuf, Vec<u8>)> {
-    fn drop_timings(value: &mut Value) {
-        match value {
-            Value::Object(map) => {
-                map.retain(|k, _| k != "timings" && k != "stages" && !k.ends_with("_seconds"));
-                map.values_mut().for_each(drop_timings);
-            }
-            Value::Array(items) => items.iter_mut().for_each(drop_timings),
-            _ => {}
-        }
-    }
-    snapshot(out)
-        .into_iter()
-        .filter_map(|(path, bytes)| Some((path, bytes?)))
-        .map(|(path, bytes)| {
-            if path == Path::new("report.json") {
-                let mut report: Value = serde_json::from_slice(&bytes).unwrap();
-                drop_timings(&mut report);
-                (path, serde_json::to_vec(&report).unwrap())
-            } else {
-                (path, bytes)
-            }
-        })
-        .collect()
-}
-
 #[test]
 fn a_rerun_on_the_same_adapter_is_bit_identical() {
     let first = previous_run_copy(TABLE, "determinism");

@@ -1,8 +1,11 @@
 //! The `s2smvs` command line: parses the arguments, runs `s2smvs::tool` and prints.
 
 use s2smvs::tool::args::{self, Command};
+use s2smvs::tool::chunk::{self, ChunkOutcome};
 use s2smvs::tool::demo::{self, DemoSummary};
 use s2smvs::tool::eval::{self, Evaluation};
+use s2smvs::tool::fuse;
+use s2smvs::tool::plan::{self, PlanSummary};
 use s2smvs::tool::reconstruct::{self, Summary};
 use s2smvs::tool::ToolError;
 use std::process::ExitCode;
@@ -27,6 +30,9 @@ fn run(command: Command) -> Result<(), ToolError> {
         Command::Help(text) => print!("{text}"),
         Command::Version => println!("s2smvs {}", env!("CARGO_PKG_VERSION")),
         Command::Reconstruct(a) => print_reconstruction(&reconstruct::run(&a)?),
+        Command::Plan(a) => print_plan(&plan::run(&a)?),
+        Command::Chunk(a) => print_chunk(&chunk::run(&a)?),
+        Command::Fuse(a) => print_reconstruction(&fuse::run(&a)?),
         Command::Eval(a) => print_evaluation(&eval::run(&a)?),
         Command::Demo(a) => print_demo(&demo::run(&a)?),
     }
@@ -49,8 +55,41 @@ fn print_reconstruction(s: &Summary) {
     );
     let colmap = if r.colmap_workspace { ", colmap/" } else { "" };
     println!(
-        "Outputs in {}: depth/, confidence/, depth_vis/, points.ply{colmap}, report.json",
+        "Outputs in {}: depth/, confidence/, depth_vis/, points.ply{colmap}, report.json \
+         (and the run's plan.json, chunks/, fusion/)",
         s.out.display()
+    );
+}
+
+fn print_plan(p: &PlanSummary) {
+    let file = p.file.display();
+    println!(
+        "Planned {} views in {} chunk(s) at {} (H x W), {} mode: {file} (SHA-256 {}).",
+        p.plan.views.len(),
+        p.plan.chunks.len(),
+        p.plan.processing_size,
+        p.plan.mode,
+        p.sha256
+    );
+    let dir = chunk::plan_dir(&p.file);
+    println!(
+        "Next: `s2smvs reconstruct --plan {file} --chunk K` for K = 0 to {}, in any order, on any machine that sees {}; then `s2smvs fuse {}`.",
+        p.plan.chunks.len() - 1,
+        dir.display(),
+        dir.display()
+    );
+}
+
+fn print_chunk(c: &ChunkOutcome) {
+    let r = &c.record;
+    let done = if c.ran { "Reconstructed" } else { "Already complete:" };
+    println!(
+        "{done} chunk {} ({} views, outputs {}) in {}; marker {}",
+        r.chunk,
+        r.report.views.len(),
+        r.report.outputs.join(", "),
+        c.dir.display(),
+        chunk::marker_path(r.chunk)
     );
 }
 

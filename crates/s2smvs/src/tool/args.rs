@@ -7,8 +7,10 @@
 //! malformed values are usage errors that name the flag; `--help` (or `-h`) anywhere
 //! after the command prints that command's help instead of running it.
 
+use super::chunk::ChunkArgs;
 use super::demo::{DemoArgs, DEFAULT_OUT};
 use super::eval::EvalArgs;
+use super::fuse::FuseArgs;
 use super::reconstruct::{Input, ReconstructArgs, DEFAULT_VIEWS_PER_CHUNK};
 use super::ToolError;
 use s2smvs_geometry::DepthRange;
@@ -23,6 +25,11 @@ pub enum Command {
     Version,
     Demo(DemoArgs),
     Reconstruct(ReconstructArgs),
+    /// `plan`: the same arguments as `reconstruct`.
+    Plan(ReconstructArgs),
+    /// `reconstruct --plan FILE --chunk K`.
+    Chunk(ChunkArgs),
+    Fuse(FuseArgs),
     Eval(EvalArgs),
 }
 
@@ -38,6 +45,8 @@ struct CommandSpec {
     summary: &'static str,
     usage: &'static str,
     flags: &'static [Flag],
+    /// The metavariable of its one positional argument, if it takes one.
+    positional: Option<&'static str>,
 }
 
 const fn flag(name: &'static str, values: &'static [&'static str], help: &'static str) -> Flag {
@@ -59,48 +68,94 @@ const DEMO: CommandSpec = CommandSpec {
         flag("--size", &["HxW"], "processing size, multiples of 28 (default: the scene's 476x644)"),
         flag("--views", &["N"], "views in the synthetic scene (default 8; more than 8 makes several chunks)"),
     ],
+    positional: None,
+};
+
+/// The inputs and options of a run, shared by `reconstruct` and `plan`.
+const RUN_FLAGS: [Flag; 10] = [
+    flag("--colmap", &["SPARSE_DIR"], "COLMAP sparse model (cameras, images, points3D as .bin or .txt)"),
+    flag("--images", &["IMAGE_DIR"], "folder the model's image names are relative to"),
+    flag("--cameras", &["FILE.json"], "camera JSON file instead of a COLMAP model (paths relative to it)"),
+    flag("--out", &["DIR"], "output folder (required); refused if not empty, unless --overwrite"),
+    flag("--views-per-chunk", &["N"], "views reconstructed together (default 8, at least 2)"),
+    flag(
+        "--size",
+        &["HxW"],
+        "processing size, multiples of 28 (default: the first image's aspect at about 476x644, \
+         never larger than the image)",
+    ),
+    flag(
+        "--depth-range",
+        &["MIN", "MAX"],
+        "depth range in the model's units for every chunk (default: from the sparse points the \
+         chunk's views see, else from the camera baselines, MODEL.md §1)",
+    ),
+    flag(
+        "--weights",
+        &["FILE"],
+        "S2S-MVS weights (safetensors, MODEL.md §6): run the network instead of the classical mode",
+    ),
+    flag(
+        "--overwrite",
+        &[],
+        "write into a non-empty --out, replacing files of the same names; its report.json is removed \
+         first, so an interrupted run never looks complete",
+    ),
+    flag("--no-colmap", &[], "do not write the COLMAP dense workspace colmap/"),
+];
+
+const RECONSTRUCT_FLAGS: [Flag; 12] = {
+    let [a, b, c, d, e, f, g, h, i, j] = RUN_FLAGS;
+    [
+        a,
+        b,
+        c,
+        d,
+        e,
+        f,
+        g,
+        h,
+        i,
+        j,
+        flag(
+            "--plan",
+            &["DIR/plan.json"],
+            "run one chunk of a plan made by `s2smvs plan` into its folder, instead of a whole run \
+             (with --chunk; no other flag)",
+        ),
+        flag(
+            "--chunk",
+            &["K"],
+            "the chunk to run, 0 to the plan's chunk_count - 1; a chunk already complete is left as it is",
+        ),
+    ]
 };
 
 const RECONSTRUCT: CommandSpec = CommandSpec {
     name: "reconstruct",
     summary: "dense depth, confidence and a fused point cloud for every image of a calibrated image set",
     usage: "s2smvs reconstruct (--colmap SPARSE_DIR --images IMAGE_DIR | --cameras FILE.json) --out DIR \
-            [options]",
-    flags: &[
-        flag("--colmap", &["SPARSE_DIR"], "COLMAP sparse model (cameras, images, points3D as .bin or .txt)"),
-        flag("--images", &["IMAGE_DIR"], "folder the model's image names are relative to"),
-        flag(
-            "--cameras",
-            &["FILE.json"],
-            "camera JSON file instead of a COLMAP model (paths relative to it)",
-        ),
-        flag("--out", &["DIR"], "output folder (required); refused if not empty, unless --overwrite"),
-        flag("--views-per-chunk", &["N"], "views reconstructed together (default 8, at least 2)"),
-        flag(
-            "--size",
-            &["HxW"],
-            "processing size, multiples of 28 (default: the first image's aspect at about 476x644, \
-             never larger than the image)",
-        ),
-        flag(
-            "--depth-range",
-            &["MIN", "MAX"],
-            "depth range in the model's units for every chunk (default: from the sparse points the \
-             chunk's views see, else from the camera baselines, MODEL.md §1)",
-        ),
-        flag(
-            "--weights",
-            &["FILE"],
-            "S2S-MVS weights (safetensors, MODEL.md §6): run the network instead of the classical mode",
-        ),
-        flag(
-            "--overwrite",
-            &[],
-            "write into a non-empty --out, replacing files of the same names; its report.json is removed \
-             first, so an interrupted run never looks complete",
-        ),
-        flag("--no-colmap", &[], "do not write the COLMAP dense workspace colmap/"),
-    ],
+            [options]\n       s2smvs reconstruct --plan DIR/plan.json --chunk K",
+    flags: &RECONSTRUCT_FLAGS,
+    positional: None,
+};
+
+const PLAN: CommandSpec = CommandSpec {
+    name: "plan",
+    summary: "check every input as reconstruct does and write DIR/plan.json (its chunks, for \
+              `reconstruct --plan` on many machines, then `fuse`), nothing else",
+    usage: "s2smvs plan (--colmap SPARSE_DIR --images IMAGE_DIR | --cameras FILE.json) --out DIR [options]",
+    flags: &RUN_FLAGS,
+    positional: None,
+};
+
+const FUSE: CommandSpec = CommandSpec {
+    name: "fuse",
+    summary: "fuse the finished chunks of DIR/plan.json into points.ply and write report.json; \
+              refuses, by name, chunks that are missing or incomplete",
+    usage: "s2smvs fuse DIR",
+    flags: &[],
+    positional: Some("DIR"),
 };
 
 const EVAL: CommandSpec = CommandSpec {
@@ -113,9 +168,10 @@ const EVAL: CommandSpec = CommandSpec {
         flag("--gt", &["SCENE_DIR"], "the scene folder (sparse/, images/, gt/S.npy)"),
         flag("--json", &["FILE"], "where to write the scores (default DIR/eval.json)"),
     ],
+    positional: None,
 };
 
-const COMMANDS: [&CommandSpec; 3] = [&DEMO, &RECONSTRUCT, &EVAL];
+const COMMANDS: [&CommandSpec; 5] = [&DEMO, &RECONSTRUCT, &PLAN, &FUSE, &EVAL];
 
 fn is_help(token: &str) -> bool {
     token == "--help" || token == "-h"
@@ -174,16 +230,24 @@ fn command_help(spec: &CommandSpec) -> String {
 struct Given {
     command: &'static str,
     values: Vec<(&'static str, Vec<String>)>,
+    positional: Option<String>,
 }
 
 impl Given {
     fn parse(spec: &CommandSpec, tokens: &[String]) -> Result<Given, ToolError> {
         let usage = |m: String| ToolError::Usage(format!("s2smvs {}: {m}", spec.name));
         let mut values: Vec<(&'static str, Vec<String>)> = Vec::new();
+        let mut positional = None;
         let mut rest = tokens.iter();
         while let Some(token) = rest.next() {
             if !token.starts_with("--") {
-                return Err(usage(format!("unexpected argument {token:?} (flags start with --)")));
+                match spec.positional {
+                    Some(_) if positional.is_none() => {
+                        positional = Some(token.clone());
+                        continue;
+                    }
+                    _ => return Err(usage(format!("unexpected argument {token:?} (flags start with --)"))),
+                }
             }
             let (name, inline) = match token.split_once('=') {
                 Some((name, value)) => (name, Some(value.to_string())),
@@ -214,7 +278,7 @@ impl Given {
             };
             values.push((f.name, got));
         }
-        Ok(Given { command: spec.name, values })
+        Ok(Given { command: spec.name, values, positional })
     }
 
     fn get(&self, name: &str) -> Option<&[String]> {
@@ -251,7 +315,7 @@ impl Given {
 pub fn parse(args: &[String]) -> Result<Command, ToolError> {
     let Some((first, rest)) = args.split_first() else {
         return Err(ToolError::Usage(
-            "no command given; expected demo, reconstruct or eval (see s2smvs --help)".into(),
+            "no command given; expected demo, reconstruct, plan, fuse or eval (see s2smvs --help)".into(),
         ));
     };
     match first.as_str() {
@@ -264,7 +328,7 @@ pub fn parse(args: &[String]) -> Result<Command, ToolError> {
     }
     let spec = COMMANDS.iter().find(|s| s.name == first).ok_or_else(|| {
         ToolError::Usage(format!(
-            "unknown command {first:?}; expected demo, reconstruct or eval (see s2smvs --help)"
+            "unknown command {first:?}; expected demo, reconstruct, plan, fuse or eval (see s2smvs --help)"
         ))
     })?;
     if rest.iter().any(|t| is_help(t)) {
@@ -273,7 +337,12 @@ pub fn parse(args: &[String]) -> Result<Command, ToolError> {
     let given = Given::parse(spec, rest)?;
     match spec.name {
         "demo" => demo(&given).map(Command::Demo),
+        "reconstruct" if given.get("--plan").is_some() || given.get("--chunk").is_some() => {
+            chunk(&given).map(Command::Chunk)
+        }
         "reconstruct" => reconstruct(&given).map(Command::Reconstruct),
+        "plan" => reconstruct(&given).map(Command::Plan),
+        "fuse" => fuse(&given).map(Command::Fuse),
         _ => eval(&given).map(Command::Eval),
     }
 }
@@ -290,8 +359,30 @@ fn demo(given: &Given) -> Result<DemoArgs, ToolError> {
     Ok(args)
 }
 
+fn chunk(given: &Given) -> Result<ChunkArgs, ToolError> {
+    let usage = |m: String| ToolError::Usage(format!("s2smvs reconstruct: {m}"));
+    if let Some((other, _)) = given.values.iter().find(|(n, _)| !["--plan", "--chunk"].contains(n)) {
+        return Err(usage(format!(
+            "{other} cannot go with --plan: the plan holds the run's inputs and options"
+        )));
+    }
+    let plan = given.required_path("--plan", "DIR/plan.json")?;
+    let chunk = given
+        .number("--chunk", 0, "a chunk index (0, 1, ...)")?
+        .ok_or_else(|| usage("--plan needs --chunk K".into()))?;
+    Ok(ChunkArgs { plan, chunk })
+}
+
+fn fuse(given: &Given) -> Result<FuseArgs, ToolError> {
+    let dir = given
+        .positional
+        .clone()
+        .ok_or_else(|| ToolError::Usage("s2smvs fuse: missing DIR, the folder of plan.json".into()))?;
+    Ok(FuseArgs { dir: dir.into() })
+}
+
 fn reconstruct(given: &Given) -> Result<ReconstructArgs, ToolError> {
-    let usage = |m: &str| ToolError::Usage(format!("s2smvs reconstruct: {m}"));
+    let usage = |m: &str| ToolError::Usage(format!("s2smvs {}: {m}", given.command));
     let input = match (given.path("--colmap"), given.path("--images"), given.path("--cameras")) {
         (Some(sparse), Some(images), None) => Input::Colmap { sparse, images },
         (None, None, Some(json)) => Input::Cameras(json),
@@ -475,5 +566,35 @@ mod tests {
             (d.out, d.views, d.size),
             (PathBuf::from("x"), 12, Some(ProcessingSize { height: 112, width: 168 }))
         );
+    }
+
+    #[test]
+    fn plan_chunk_and_fuse() {
+        let Command::Plan(p) = parse_line("plan --colmap s --images i --out o --views-per-chunk 4").unwrap()
+        else {
+            panic!()
+        };
+        assert_eq!((p.out, p.views_per_chunk), (PathBuf::from("o"), 4));
+        let Command::Chunk(c) = parse_line("reconstruct --plan o/plan.json --chunk 3").unwrap() else {
+            panic!()
+        };
+        assert_eq!(c, ChunkArgs { plan: "o/plan.json".into(), chunk: 3 });
+        let Command::Fuse(f) = parse_line("fuse o").unwrap() else { panic!() };
+        assert_eq!(f, FuseArgs { dir: "o".into() });
+        for (line, says) in [
+            ("reconstruct --plan o/plan.json", "--plan needs --chunk K"),
+            ("reconstruct --chunk 1", "missing --plan"),
+            ("reconstruct --plan o/plan.json --chunk x", "--chunk x"),
+            ("reconstruct --plan o/plan.json --chunk -1", "--chunk -1"),
+            ("reconstruct --plan o/plan.json --chunk 1 --size 28x28", "--size cannot go with --plan"),
+            ("plan --colmap s --images i", "s2smvs plan: missing --out DIR"),
+            ("plan --colmap s --images i --out o --plan p", "unknown flag --plan"),
+            ("fuse", "missing DIR"),
+            ("fuse a b", "unexpected argument \"b\""),
+            ("fuse a --out b", "unknown flag --out"),
+        ] {
+            let e = usage_error(line);
+            assert!(e.contains(says), "{line:?}: {e:?} should contain {says:?}");
+        }
     }
 }

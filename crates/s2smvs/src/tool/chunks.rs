@@ -30,6 +30,7 @@
 use glam::DVec3;
 use s2smvs_input::InputScene;
 use std::cmp::Ordering;
+use std::collections::HashMap;
 
 /// Points seen at a smaller angle from two views do not count towards their overlap.
 const MIN_TRIANGULATION_ANGLE_DEG: f64 = 1.0;
@@ -54,7 +55,7 @@ pub fn plan(scene: &InputScene, per_chunk: usize) -> Vec<Chunk> {
     let mut chunks = Vec::new();
     while let Some(anchor) = done.iter().position(|d| !d) {
         let mut views = vec![anchor];
-        views.extend(overlap.best_partners(anchor).into_iter().take(per_chunk - 1));
+        views.extend(overlap.best_partners(anchor, per_chunk - 1));
         let mut outputs: Vec<usize> = views.iter().copied().filter(|&v| !done[v]).collect();
         outputs.sort_unstable();
         outputs.iter().for_each(|&v| done[v] = true);
@@ -63,13 +64,36 @@ pub fn plan(scene: &InputScene, per_chunk: usize) -> Vec<Chunk> {
     chunks
 }
 
-/// Pairwise overlap scores.
+/// Each view's `count` best partners by the same ranking, ascending: the views fusion
+/// checks its pixels against (`s2smvs_outputs::fuse_streaming`). With no more views than
+/// `count + 1`, every other view.
+pub fn neighbours(scene: &InputScene, count: usize) -> Vec<Vec<usize>> {
+    let n = scene.views.len();
+    if n <= count + 1 {
+        return (0..n).map(|v| (0..n).filter(|&j| j != v).collect()).collect();
+    }
+    let overlap = Overlap::new(scene);
+    (0..n)
+        .map(|v| {
+            let mut partners = overlap.best_partners(v, count);
+            partners.sort_unstable();
+            partners
+        })
+        .collect()
+}
+
+/// Pairwise overlap scores, kept sparse (memory linear in the views and tracks): shared
+/// points only for the pairs that share any, the geometric score computed when asked.
 struct Overlap {
-    /// `shared[i][j]`: points seen by both at a useful angle.
-    shared: Vec<Vec<u32>>,
+    /// `shared[i]`: `(j, points seen by i and j at a useful angle)`, for the j with any.
+    shared: Vec<HashMap<usize, u32>>,
     /// Whether the scene has tracks at all (else only the geometric score ranks).
     tracks: bool,
-    geometric: Vec<Vec<f64>>,
+    centres: Vec<DVec3>,
+    /// Optical axes in the world.
+    axes: Vec<DVec3>,
+    /// The median distance between a camera and its nearest neighbour.
+    spacing: f64,
 }
 
 impl Overlap {
@@ -77,57 +101,67 @@ impl Overlap {
         let n = scene.views.len();
         let centres: Vec<DVec3> = scene.views.iter().map(|v| v.camera.centre()).collect();
         let min_cos = MIN_TRIANGULATION_ANGLE_DEG.to_radians().cos();
-        let mut shared = vec![vec![0u32; n]; n];
+        let mut shared = vec![HashMap::new(); n];
         for point in &scene.points {
             let rays: Vec<DVec3> =
                 point.views.iter().map(|&v| (point.xyz - centres[v]).normalize()).collect();
             for (a, &i) in point.views.iter().enumerate() {
                 for (b, &j) in point.views.iter().enumerate().skip(a + 1) {
                     if rays[a].dot(rays[b]) <= min_cos {
-                        shared[i][j] += 1;
-                        shared[j][i] += 1;
+                        *shared[i].entry(j).or_insert(0) += 1;
+                        *shared[j].entry(i).or_insert(0) += 1;
                     }
                 }
             }
         }
         let tracks = scene.points.iter().any(|p| !p.views.is_empty());
-        Overlap { shared, tracks, geometric: geometric_scores(scene, &centres) }
+        // The optical axis in the world is the third row of R (R maps world to camera).
+        let axes = scene.views.iter().map(|v| v.camera.rotation.row(2).normalize()).collect();
+        let mut nearest: Vec<f64> = (0..n)
+            .map(|i| {
+                (0..n)
+                    .filter(|&j| j != i)
+                    .map(|j| centres[i].distance(centres[j]))
+                    .fold(f64::INFINITY, f64::min)
+            })
+            .filter(|d| d.is_finite() && *d > 0.0)
+            .collect();
+        nearest.sort_by(f64::total_cmp);
+        let spacing = nearest.get(nearest.len() / 2).copied().unwrap_or(1.0);
+        Overlap { shared, tracks, centres, axes, spacing }
     }
 
-    /// The other views, best partner first; with tracks, only those sharing a point
-    /// (all of them if none does, so that the anchor is never alone).
-    fn best_partners(&self, anchor: usize) -> Vec<usize> {
-        let mut others: Vec<usize> = (0..self.shared.len()).filter(|&j| j != anchor).collect();
-        if self.tracks && others.iter().any(|&j| self.shared[anchor][j] > 0) {
-            others.retain(|&j| self.shared[anchor][j] > 0);
+    fn shared(&self, i: usize, j: usize) -> u32 {
+        self.shared[i].get(&j).copied().unwrap_or(0)
+    }
+
+    fn geometric(&self, i: usize, j: usize) -> f64 {
+        self.axes[i].dot(self.axes[j]).max(0.0)
+            / (1.0 + self.centres[i].distance(self.centres[j]) / self.spacing)
+    }
+
+    /// At most `count` other views, best partner first; with tracks, only those sharing a
+    /// point (any of them if none does, so that the anchor is never alone).
+    fn best_partners(&self, anchor: usize, count: usize) -> Vec<usize> {
+        let mut others: Vec<usize> = if self.tracks && !self.shared[anchor].is_empty() {
+            self.shared[anchor].keys().copied().collect()
+        } else {
+            (0..self.centres.len()).filter(|&j| j != anchor).collect()
+        };
+        let order = |&a: &usize, &b: &usize| {
+            let (sa, sb) = (self.shared(anchor, a), self.shared(anchor, b));
+            let (ga, gb) = (self.geometric(anchor, a), self.geometric(anchor, b));
+            sb.cmp(&sa).then(gb.partial_cmp(&ga).unwrap_or(Ordering::Equal)).then(a.cmp(&b))
+        };
+        // The best `count` without sorting them all: ranking every view for every view
+        // would be quadratic in the views times their logarithm.
+        if others.len() > count && count > 0 {
+            others.select_nth_unstable_by(count - 1, order);
         }
-        others.sort_by(|&a, &b| {
-            let (s, g) = (&self.shared[anchor], &self.geometric[anchor]);
-            s[b].cmp(&s[a]).then(g[b].partial_cmp(&g[a]).unwrap_or(Ordering::Equal)).then(a.cmp(&b))
-        });
+        others.truncate(count);
+        others.sort_by(order);
         others
     }
-}
-
-fn geometric_scores(scene: &InputScene, centres: &[DVec3]) -> Vec<Vec<f64>> {
-    let n = centres.len();
-    // The optical axis in the world is the third row of R (R maps world to camera).
-    let axes: Vec<DVec3> = scene.views.iter().map(|v| v.camera.rotation.row(2).normalize()).collect();
-    let mut nearest: Vec<f64> = (0..n)
-        .map(|i| {
-            (0..n).filter(|&j| j != i).map(|j| centres[i].distance(centres[j])).fold(f64::INFINITY, f64::min)
-        })
-        .filter(|d| d.is_finite() && *d > 0.0)
-        .collect();
-    nearest.sort_by(f64::total_cmp);
-    let spacing = nearest.get(nearest.len() / 2).copied().unwrap_or(1.0);
-    (0..n)
-        .map(|i| {
-            (0..n)
-                .map(|j| axes[i].dot(axes[j]).max(0.0) / (1.0 + centres[i].distance(centres[j]) / spacing))
-                .collect()
-        })
-        .collect()
 }
 
 #[cfg(test)]
@@ -218,8 +252,25 @@ mod tests {
         };
         scene.points = vec![point(vec![0, 1]), point(vec![0, 1]), point(vec![0, 2])];
         let overlap = Overlap::new(&scene);
-        assert_eq!(overlap.shared[0][1], 0);
-        assert_eq!(overlap.shared[0][2], 1);
-        assert_eq!(overlap.best_partners(0), vec![2]);
+        assert_eq!(overlap.shared(0, 1), 0);
+        assert_eq!(overlap.shared(0, 2), 1);
+        assert_eq!(overlap.best_partners(0, 3), vec![2]);
+    }
+
+    #[test]
+    fn neighbours_are_the_best_partners_ascending() {
+        let scene = line_scene(10, vec![]);
+        let n = neighbours(&scene, 4);
+        assert_eq!(n[0], vec![1, 2, 3, 4]);
+        assert_eq!(n[5], vec![3, 4, 6, 7]);
+        assert!(n.iter().enumerate().all(|(v, list)| list.len() == 4 && !list.contains(&v)));
+        // Few views: every other one.
+        assert_eq!(neighbours(&line_scene(3, vec![]), 4), vec![vec![1, 2], vec![0, 2], vec![0, 1]]);
+        // The partial selection ranks like a full sort.
+        let overlap = Overlap::new(&scene);
+        for anchor in 0..10 {
+            let all = overlap.best_partners(anchor, 9);
+            assert_eq!(overlap.best_partners(anchor, 3), all[..3]);
+        }
     }
 }

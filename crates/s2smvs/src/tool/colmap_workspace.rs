@@ -1,6 +1,7 @@
 //! `colmap/`: a COLMAP dense workspace that `colmap stereo_fusion --workspace_path
 //! OUT/colmap --input_type geometric` consumes as it is:
-//! - `images/NAME`: byte copies of the input images (fusion takes colours from them);
+//! - `images/NAME`: byte copies of the input images (fusion takes colours from them),
+//!   each copied by the chunk that outputs the view;
 //! - `sparse/{cameras,images,points3D}.txt`: the input's cameras as PINHOLE at the
 //!   images' own size and their world poses (no points: fusion needs none);
 //! - `stereo/depth_maps/NAME.geometric.bin`, `stereo/normal_maps/NAME.geometric.bin`
@@ -12,6 +13,7 @@
 //! absolute path) every view uses its stem plus the name's extension, so no name can
 //! leave the workspace and the workspace stays self-consistent.
 
+use super::plan::Plan;
 use super::ToolError;
 use glam::DQuat;
 use s2smvs_input::InputScene;
@@ -40,15 +42,26 @@ pub fn names(scene: &InputScene) -> Vec<String> {
         .collect()
 }
 
-/// Writes everything but the per-view maps.
-pub fn write(out: &OutputDir, scene: &InputScene, names: &[String]) -> Result<(), ToolError> {
+/// Copies a view's image into the workspace as `images/NAME` (each chunk copies the
+/// images of the views it outputs).
+pub fn copy_image(out: &OutputDir, image: &Path, name: &str) -> Result<(), ToolError> {
+    let bytes = std::fs::read(image)
+        .map_err(|source| s2smvs_input::InputError::Io { path: image.to_path_buf(), source })?;
+    write_atomic(&out.path(&format!("colmap/images/{name}"))?, &bytes)?;
+    Ok(())
+}
+
+/// Writes the model and the configuration files (everything but the per-view maps and
+/// images).
+pub fn write_model(out: &OutputDir, plan: &Plan) -> Result<(), ToolError> {
     let (mut cameras, mut images) = (String::new(), String::new());
     let (mut fusion, mut patch_match) = (String::new(), String::new());
     cameras.push_str("# CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[] (written by s2smvs)\n");
     images.push_str("# IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME; then an empty POINTS2D line\n");
-    for (i, (view, name)) in scene.views.iter().zip(names).enumerate() {
+    for (i, view) in plan.views.iter().enumerate() {
+        let Some(name) = &view.colmap_name else { continue };
         let id = i + 1;
-        let c = &view.camera;
+        let c = view.camera.camera();
         let k = &c.intrinsics;
         let _ =
             writeln!(cameras, "{id} PINHOLE {} {} {} {} {} {}", c.width, c.height, k.fx, k.fy, k.cx, k.cy);
@@ -58,9 +71,6 @@ pub fn write(out: &OutputDir, scene: &InputScene, names: &[String]) -> Result<()
             writeln!(images, "{id} {} {} {} {} {} {} {} {id} {name}\n", q.w, q.x, q.y, q.z, t.x, t.y, t.z);
         let _ = writeln!(fusion, "{name}");
         let _ = writeln!(patch_match, "{name}\n__auto__, 20");
-        let bytes = std::fs::read(&view.image_path)
-            .map_err(|source| s2smvs_input::InputError::Io { path: view.image_path.clone(), source })?;
-        write_atomic(&out.path(&format!("colmap/images/{name}"))?, &bytes)?;
     }
     write_atomic(&out.path("colmap/sparse/cameras.txt")?, cameras.as_bytes())?;
     write_atomic(&out.path("colmap/sparse/images.txt")?, images.as_bytes())?;

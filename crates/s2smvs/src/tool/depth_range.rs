@@ -18,14 +18,14 @@
 
 use s2smvs_geometry::{Camera, DepthRange, GeometryError};
 use s2smvs_input::InputScene;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 const PERCENTILES: (f64, f64) = (0.01, 0.99);
 const WIDENING: f64 = 1.5;
 const MIN_OBSERVATIONS: usize = 20;
 
 /// Where a chunk's range came from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum RangeSource {
     User,
@@ -36,7 +36,7 @@ pub enum RangeSource {
     Baselines,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ChosenRange {
     pub min: f64,
     pub max: f64,

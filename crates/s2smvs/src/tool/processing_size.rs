@@ -6,7 +6,7 @@
 //! (about) its own size, since upsampling adds pixels but no detail to match.
 
 use super::ToolError;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::str::FromStr;
 
@@ -15,7 +15,7 @@ pub const MULTIPLE: u32 = 28;
 /// The default's target: 476 x 644 pixels (H x W).
 const TARGET_AREA: f64 = 476.0 * 644.0;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ProcessingSize {
     pub height: u32,
     pub width: u32,

@@ -6,8 +6,8 @@
 //! complete run and a folder without it an incomplete one (`s2smvs eval` refuses it).
 //!
 //! Everything in it is a function of the inputs, the arguments and the adapter, except
-//! the wall-clock seconds: the `timings` object and every field named `*_seconds` or
-//! `stages` (per chunk, and inside each chunk's `engine`). Two runs on the same inputs
+//! what the run cost: the `timings` object (seconds and peak memory) and every field
+//! named `*_seconds` or `stages` (per chunk, and inside each chunk's `engine`). Two runs on the same inputs
 //! and adapter write reports that are identical once those are dropped (tested in
 //! `tests/bad_runs.rs`); they stay in the report because a slow run is explained by them.
 
@@ -16,7 +16,7 @@ use super::processing_size::ProcessingSize;
 use super::ToolError;
 use crate::Gpu;
 use s2smvs_outputs::{write_atomic, FusionCounts, FusionParams, OutputDir};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// The report's name in the output folder.
 pub const FILE: &str = "report.json";
@@ -24,8 +24,9 @@ pub const FILE: &str = "report.json";
 #[derive(Debug, Clone, Serialize)]
 pub struct Report {
     pub tool: String,
+    /// The adapter of chunk 0 (each chunk names its own: a distributed run may use several).
     pub adapter: Adapter,
-    pub mode: &'static str,
+    pub mode: String,
     pub input: InputSummary,
     pub processing_size: ProcessingSize,
     pub views_per_chunk: usize,
@@ -34,6 +35,11 @@ pub struct Report {
     /// The engine's settings.
     pub settings: serde_json::Value,
     pub fusion: FusionParams,
+    /// Views fusion compared each view's pixels with, and held at most at once.
+    pub fusion_neighbours: usize,
+    pub fusion_cache_views: usize,
+    /// Views' maps fusion read back: the number of views when none was read twice.
+    pub fusion_loads: usize,
     /// Whether `colmap/` was written.
     pub colmap_workspace: bool,
     pub chunks: Vec<ChunkReport>,
@@ -43,7 +49,8 @@ pub struct Report {
     pub timings: Timings,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Adapter {
     pub name: String,
     pub backend: String,
@@ -65,22 +72,25 @@ impl Adapter {
     }
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct InputSummary {
     /// "colmap" or "cameras".
-    pub kind: &'static str,
+    pub kind: String,
     pub paths: Vec<String>,
     pub views: usize,
     pub sparse_points: usize,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ChunkReport {
     /// Image names; the first is the anchor (the chunk's view 0).
     pub views: Vec<String>,
     /// The views whose outputs come from this chunk.
     pub outputs: Vec<String>,
     pub depth_range: ChosenRange,
+    pub adapter: Adapter,
     /// Seconds in the engine (GPU, including reading its results back) and writing the
     /// chunk's view outputs.
     pub engine_seconds: f64,
@@ -91,7 +101,8 @@ pub struct ChunkReport {
     pub engine: serde_json::Value,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ViewReport {
     pub name: String,
     pub stem: String,
@@ -106,7 +117,11 @@ pub struct ViewReport {
     pub fused_points: usize,
 }
 
-#[derive(Debug, Clone, Default, Serialize)]
+/// What a run cost. In a run spread over processes (`s2smvs plan`, `reconstruct --plan`,
+/// `fuse`), seconds are summed over the chunks' processes and fusion's, and the peak is
+/// the largest of theirs.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Timings {
     /// Choosing the mode and compiling its kernels.
     pub setup_seconds: f64,
@@ -119,6 +134,8 @@ pub struct Timings {
     pub total_seconds: f64,
     /// Engine stages summed over chunks, in order of first appearance.
     pub stages: Vec<(String, f64)>,
+    /// The process's peak resident memory (`VmHWM`; Linux only).
+    pub peak_rss_bytes: Option<u64>,
 }
 
 impl Timings {
@@ -132,6 +149,14 @@ impl Timings {
             }
         }
     }
+}
+
+/// This process's peak resident set size so far, from `/proc/self/status` (Linux).
+pub fn peak_rss_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: u64 = line.trim_start_matches("VmHWM:").trim().trim_end_matches("kB").trim().parse().ok()?;
+    Some(kib * 1024)
 }
 
 impl Report {

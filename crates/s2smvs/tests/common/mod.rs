@@ -7,6 +7,7 @@
 #![allow(dead_code)] // each table uses the part of the harness it needs
 
 use s2smvs_scene::{render, write_scene, SceneSpec};
+use serde_json::Value;
 use std::collections::BTreeMap;
 use std::fs;
 use std::path::{Path, PathBuf};
@@ -172,4 +173,33 @@ pub fn s(path: &Path) -> &str {
 /// `&[String]` as the `&[&str]` that [`assert_refused`] takes.
 pub fn strs(args: &[String]) -> Vec<&str> {
     args.iter().map(String::as_str).collect()
+}
+
+/// Every file of a run and its bytes, with the wall-clock fields of report.json and of
+/// the chunks' markers dropped (`tool::report` names them: `timings`, `*_seconds`, `stages`).
+pub fn run_files(out: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    fn drop_timings(value: &mut Value) {
+        match value {
+            Value::Object(map) => {
+                map.retain(|k, _| k != "timings" && k != "stages" && !k.ends_with("_seconds"));
+                map.values_mut().for_each(drop_timings);
+            }
+            Value::Array(items) => items.iter_mut().for_each(drop_timings),
+            _ => {}
+        }
+    }
+    snapshot(out)
+        .into_iter()
+        .filter_map(|(path, bytes)| Some((path, bytes?)))
+        .map(|(path, bytes)| {
+            // Every marker carries its run's costs: report.json and the chunks' markers.
+            if path == Path::new("report.json") || path.starts_with("chunks") {
+                let mut report: Value = serde_json::from_slice(&bytes).unwrap();
+                drop_timings(&mut report);
+                (path, serde_json::to_vec(&report).unwrap())
+            } else {
+                (path, bytes)
+            }
+        })
+        .collect()
 }
