@@ -3,8 +3,10 @@
 mod bench_classical;
 mod bench_kernels;
 mod bench_network;
+mod bench_scale;
 mod bench_spatial;
 mod eval_suite;
+mod slurm_check;
 mod training_scenes;
 
 use std::process::ExitCode;
@@ -32,6 +34,16 @@ tasks:
         N generated scenes of the tune split (seeds S.., every family in turn; default
         8 views at 476x644, seed 0): COLMAP text model, PNGs, ground-truth depth .npy and
         scene.json each, and DIR/scenes.json; held-out seeds are refused
+  bench-scale [--views 16,64,256,1024] [--size 84x112] [--views-per-chunk 8]
+        the whole tool on scenes along a long camera path (classical mode): seconds per
+        view and peak RSS for the run and for fusion alone, one process per view count
+  slurm-check [--keep]
+        starts a single-node Slurm here (slurm-wlm and munge on loopback), runs a 24-view
+        scene through deploy/slurm in chunks of 8 and compares it byte for byte with a
+        single-process run; stops what it started
+  k8s-check [--kubernetes-version 1.29.0,1.33.0]
+        validates deploy/k8s/*.yaml against the Kubernetes schema of each version, strictly
+        (python3 with kubernetes-validate: pip install kubernetes-validate)
   init-weights --config tiny|base --seed N --out FILE
         deterministic random S2S-MVS weights (safetensors, MODEL.md §6)
   check-ply FILE
@@ -44,6 +56,11 @@ fn main() -> ExitCode {
         Some("bench-spatial") => bench_spatial::run(&args[1..]),
         Some("bench-network") => bench_network::run(&args[1..]),
         Some("bench-kernels") => bench_kernels::run(&args[1..]),
+        Some("bench-scale") => bench_scale::run(&args[1..]),
+        Some("bench-scale-one") => bench_scale::run_one(&args[1..]),
+        Some("bench-scale-fuse") => bench_scale::run_fuse(&args[1..]),
+        Some("slurm-check") => slurm_check::run(&args[1..]),
+        Some("k8s-check") => k8s_check(&args[1..]),
         Some("init-weights") => init_weights(&args[1..]),
         Some("training-scenes") => training_scenes::run(&args[1..]),
         Some("eval-suite") => eval_suite::run(&args[1..]),
@@ -76,6 +93,33 @@ pub fn size(text: &str) -> Result<(u32, u32), String> {
     let (h, w) = text.split_once('x').ok_or_else(|| format!("size `{text}` is not HxW"))?;
     let parse = |v: &str| v.parse::<u32>().map_err(|_| format!("size `{text}` is not HxW"));
     Ok((parse(h)?, parse(w)?))
+}
+
+/// The manifests against each Kubernetes version's schema; unknown fields are errors.
+fn k8s_check(args: &[String]) -> Result<(), String> {
+    let versions = flag(args, "--kubernetes-version")?.unwrap_or("1.29.0,1.33.0");
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/k8s");
+    let mut manifests: Vec<std::path::PathBuf> = std::fs::read_dir(&dir)
+        .map_err(|e| format!("{}: {e}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "yaml"))
+        .collect();
+    manifests.sort();
+    for version in versions.split(',') {
+        let status = std::process::Command::new("python3")
+            .args(["-m", "kubernetes_validate", "--strict", "--kubernetes-version", version])
+            .args(&manifests)
+            .status()
+            .map_err(|e| format!("python3: {e}"))?;
+        if !status.success() {
+            return Err(format!(
+                "k8s-check: the manifests do not validate against Kubernetes {version} \
+                 (or kubernetes-validate is missing: pip install kubernetes-validate)"
+            ));
+        }
+    }
+    println!("k8s-check: {} manifests valid against Kubernetes {versions}", manifests.len());
+    Ok(())
 }
 
 fn init_weights(args: &[String]) -> Result<(), String> {
