@@ -10,6 +10,7 @@ mod init;
 mod json;
 mod model;
 mod names;
+mod training;
 mod weights;
 mod work;
 
@@ -21,7 +22,11 @@ pub use model::{
     LayerScale, Linear, Matcher, Mlp, Model, ResidualConvUnit, Resize, Trunk, VarBuilder,
 };
 pub use names::{canonical_name, expected_tensors, is_ignored, DA2_ENCODER_PREFIX, ENCODER_PREFIX};
-pub use weights::{bf16_to_f32, f16_to_f32, save_safetensors, Weights, WeightsError, WeightsErrorKind};
+pub use training::{Training, TRAINING_KEY};
+pub use weights::{
+    bf16_to_f32, f16_to_f32, save_safetensors, save_safetensors_with_training, Weights, WeightsError,
+    WeightsErrorKind,
+};
 pub use work::stage_multiply_adds;
 
 /// `format` value of a weights file's metadata.

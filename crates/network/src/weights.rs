@@ -3,6 +3,7 @@
 use crate::config::{Config, ConfigError};
 use crate::header;
 use crate::names::{canonical_name, expected_tensors, is_ignored};
+use crate::training::{Training, TRAINING_KEY};
 use crate::{Tensor, FORMAT, FORMAT_VERSION};
 use safetensors::tensor::TensorView;
 use safetensors::Dtype;
@@ -183,6 +184,8 @@ fn check_values(name: &str, tensor: &Tensor) -> Result<(), WeightsErrorKind> {
 #[derive(Debug, Clone)]
 pub struct Weights {
     config: Config,
+    /// The optional `training` metadata entry (MODEL.md §6).
+    training: Option<Training>,
     tensors: BTreeMap<String, Tensor>,
     source: String,
 }
@@ -214,6 +217,13 @@ impl Weights {
         let fail = |kind: WeightsErrorKind| WeightsError { file: source.to_string(), kind };
         let container = header::read(bytes).map_err(fail)?;
         let config = read_config(container.metadata.as_ref()).map_err(fail)?;
+        let training = container
+            .metadata
+            .as_ref()
+            .and_then(|m| m.get(TRAINING_KEY))
+            .map(|text| Training::from_json(text))
+            .transpose()
+            .map_err(fail)?;
         let used = plan(&config, &container.tensors, |e| (&e.name, e.dtype, &e.shape)).map_err(fail)?;
         let mut tensors = BTreeMap::new();
         for (i, canonical) in used {
@@ -222,7 +232,7 @@ impl Weights {
             check_values(&e.name, &tensor).map_err(fail)?;
             tensors.insert(canonical, tensor);
         }
-        Ok(Weights { config, tensors, source: source.to_string() })
+        Ok(Weights { config, training, tensors, source: source.to_string() })
     }
 
     /// The same validation for tensors already in memory (e.g. [`crate::init_weights`]).
@@ -238,11 +248,16 @@ impl Weights {
             check_values(&canonical, &tensor).map_err(fail)?;
             out.insert(canonical, tensor);
         }
-        Ok(Weights { config, tensors: out, source })
+        Ok(Weights { config, training: None, tensors: out, source })
     }
 
     pub fn config(&self) -> &Config {
         &self.config
+    }
+
+    /// How the weights were made, when the file says (`training` metadata).
+    pub fn training(&self) -> Option<&Training> {
+        self.training.as_ref()
     }
 
     /// Where the weights came from (a path, or `<memory>`).
@@ -335,6 +350,21 @@ pub fn save_safetensors(
     config: &Config,
     tensors: &[(String, Tensor)],
 ) -> Result<(), WeightsError> {
+    save_safetensors_with_training(path, config, None, tensors)
+}
+
+/// [`save_safetensors`] with the optional `training` metadata entry (its JSON text,
+/// written as given; [`Weights::open`] validates it).
+pub fn save_safetensors_with_training(
+    path: impl AsRef<Path>,
+    config: &Config,
+    training: Option<&str>,
+    tensors: &[(String, Tensor)],
+) -> Result<(), WeightsError> {
+    let mut metadata = metadata(config);
+    if let Some(text) = training {
+        metadata.insert(TRAINING_KEY.to_string(), text.to_string());
+    }
     let raw: Vec<_> = tensors
         .iter()
         .map(|(n, t)| {
@@ -342,7 +372,7 @@ pub fn save_safetensors(
             (n.clone(), Dtype::F32, t.shape.clone(), bytes)
         })
         .collect();
-    write_raw(path.as_ref(), Some(metadata(config)), &raw)
+    write_raw(path.as_ref(), Some(metadata), &raw)
 }
 
 #[cfg(test)]

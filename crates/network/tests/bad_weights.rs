@@ -39,6 +39,20 @@ fn the_unspoiled_builder_file_loads() {
     assert_eq!(w.names().count(), Builder::valid().entries.len());
 }
 
+/// The `training` rows fail for their value, not for the key: a good entry loads, with
+/// its unknown keys kept.
+#[test]
+fn a_valid_training_entry_is_read_and_its_unknown_keys_kept() {
+    let mut b = Builder::valid();
+    b.set_metadata("training", r#"{"size":"112x168","views":4,"data":"tune seeds 0-99","future":[1]}"#);
+    let w = Weights::from_bytes(&b.bytes(), SOURCE).unwrap();
+    let t = w.training().expect("the entry is read");
+    assert_eq!((t.size, t.views), (Some((112, 168)), Some(4)));
+    assert_eq!(t.entry["data"], "tune seeds 0-99");
+    assert_eq!(t.entry["future"][0], 1);
+    assert!(Weights::from_bytes(&Builder::valid().bytes(), SOURCE).unwrap().training().is_none());
+}
+
 #[test]
 fn files_that_are_not_there_or_not_files_are_refused_by_path() {
     let dir = std::env::temp_dir().join(format!("s2smvs-network-bad-weights-{}", std::process::id()));

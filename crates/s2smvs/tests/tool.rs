@@ -669,3 +669,41 @@ fn weights_run_the_network_end_to_end() {
         assert!(points.iter().all(|p| p.is_finite()));
     }
 }
+
+/// Weights that record their training size (MODEL.md §6 `training.size`) run at it when
+/// no `--size` is given; `--size` still wins. The small scene's own default is 112x168.
+#[test]
+fn weights_run_at_their_training_size_without_size() {
+    let dir = fresh_dir("network-training-size");
+    let weights = dir.join("trained.safetensors");
+    let config = s2smvs_network::Config::tiny();
+    let training = r#"{"size":"56x84","views":3,"note":"random weights"}"#;
+    s2smvs_network::save_safetensors_with_training(
+        &weights,
+        &config,
+        Some(training),
+        &s2smvs_network::init_weights(&config, 1),
+    )
+    .unwrap();
+    let scene = small_scene();
+    for (size, want) in [(None, [56, 84]), (Some("84x112"), [84, 112])] {
+        let out = dir.join(format!("out-{want:?}"));
+        let mut args = vec![
+            "reconstruct",
+            "--colmap",
+            s(&scene.join("sparse")),
+            "--images",
+            s(&scene.join("images")),
+            "--out",
+            s(&out),
+            "--weights",
+            s(&weights),
+            "--no-colmap",
+        ];
+        args.extend(size.map(|v| ["--size", v]).into_iter().flatten());
+        let (code, _, stderr) = binary(&args);
+        assert_eq!(code, Some(0), "{stderr:?}");
+        let report: Value = serde_json::from_slice(&fs::read(out.join("report.json")).unwrap()).unwrap();
+        assert_eq!(report["processing_size"], serde_json::json!({ "height": want[0], "width": want[1] }));
+    }
+}

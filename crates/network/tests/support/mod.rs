@@ -174,6 +174,8 @@ macro_rules! for_each_row {
             unknown_config_key, config_key_listed_twice, config_value_not_an_integer,
             dim_not_divisible_by_heads, head_dim_not_a_multiple_of_4, head_steps_beyond_steps,
             head_steps_zero, patch_not_14, hypotheses_below_2, dim_above_the_limit,
+            training_not_json, training_not_an_object, training_key_listed_twice,
+            training_size_not_multiples_of_28, training_size_not_hxw, training_views_below_2,
         }
     };
 }
@@ -520,4 +522,42 @@ pub fn dim_above_the_limit() -> Row {
     let dim = 2 * MAX_WIDTH;
     b.edit_config("\"dim\":64", &format!("\"dim\":{dim}"));
     row(b.bytes(), "Config", &["config key `dim`", &format!("{dim} is above"), &MAX_WIDTH.to_string()])
+}
+
+/// MODEL.md §6: the optional `training` entry is a JSON object...
+pub fn training_not_json() -> Row {
+    let mut b = Builder::valid();
+    b.set_metadata("training", "{\"size\": \"112x168\"");
+    row(b.bytes(), "Metadata", &["metadata `training`", "not valid JSON"])
+}
+
+pub fn training_not_an_object() -> Row {
+    let mut b = Builder::valid();
+    b.set_metadata("training", "[\"112x168\", 4]");
+    row(b.bytes(), "Metadata", &["metadata `training`", "expected a JSON object"])
+}
+
+pub fn training_key_listed_twice() -> Row {
+    let mut b = Builder::valid();
+    b.set_metadata("training", r#"{"size":"112x168","size":"56x84"}"#);
+    row(b.bytes(), "Metadata", &["metadata `training`", "`size` is listed twice"])
+}
+
+/// ...whose `size` is a processing size: multiples of 28 (§0).
+pub fn training_size_not_multiples_of_28() -> Row {
+    let mut b = Builder::valid();
+    b.set_metadata("training", r#"{"size":"120x160","views":4}"#);
+    row(b.bytes(), "Metadata", &["metadata `training`", "`size` \"120x160\"", "multiples of 28"])
+}
+
+pub fn training_size_not_hxw() -> Row {
+    let mut b = Builder::valid();
+    b.set_metadata("training", r#"{"size":112}"#);
+    row(b.bytes(), "Metadata", &["metadata `training`", "`size` 112", "\"HxW\""])
+}
+
+pub fn training_views_below_2() -> Row {
+    let mut b = Builder::valid();
+    b.set_metadata("training", r#"{"size":"112x168","views":1}"#);
+    row(b.bytes(), "Metadata", &["metadata `training`", "`views` 1", "at least 2"])
 }

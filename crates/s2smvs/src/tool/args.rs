@@ -79,8 +79,8 @@ const RECONSTRUCT: CommandSpec = CommandSpec {
         flag(
             "--size",
             &["HxW"],
-            "processing size, multiples of 28 (default: the first image's aspect at about 476x644, \
-             never larger than the image)",
+            "processing size, multiples of 28 (default: the size --weights were trained at if the \
+             file says, else the first image's aspect at about 476x644, never larger than the image)",
         ),
         flag(
             "--depth-range",

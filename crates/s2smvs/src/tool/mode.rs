@@ -4,6 +4,7 @@
 //! user, never from sparse points (its depth activation is defined on that range), and
 //! whose confidence Σ is written for every pixel, never used to mask depth.
 
+use super::processing_size::ProcessingSize;
 use super::ToolError;
 use crate::classical::{Classical, ClassicalSettings, Views};
 use crate::network::{stage_totals, NetworkGpu};
@@ -14,8 +15,16 @@ use std::path::Path;
 /// Both modes boxed: the engine is built once and moved about, and its variants differ
 /// widely in size.
 pub enum Engine {
-    Classical { kernels: Box<Classical>, settings: ClassicalSettings },
-    Network { network: Box<NetworkGpu>, config: serde_json::Value },
+    Classical {
+        kernels: Box<Classical>,
+        settings: ClassicalSettings,
+    },
+    Network {
+        network: Box<NetworkGpu>,
+        config: serde_json::Value,
+        /// The size the weights were trained at (their `training` metadata), if they say.
+        trained_size: Option<ProcessingSize>,
+    },
 }
 
 /// One chunk's results at processing size, `[V, H, W]` in the chunk's view order.
@@ -34,14 +43,17 @@ pub struct ChunkMaps {
 /// `ClassicalSettings::default()`.
 pub fn choose(gpu: &Gpu, weights: Option<&Path>) -> Result<Engine, ToolError> {
     if let Some(path) = weights {
-        let model =
-            s2smvs_network::Model::open(path).map_err(|e| ToolError::Invalid(format!("--weights: {e}")))?;
+        let invalid = |e: s2smvs_network::WeightsError| ToolError::Invalid(format!("--weights: {e}"));
+        let weights = s2smvs_network::Weights::open(path).map_err(invalid)?;
+        let trained_size =
+            weights.training().and_then(|t| t.size).map(|(height, width)| ProcessingSize { height, width });
+        let model = s2smvs_network::Model::new(weights).map_err(invalid)?;
         let config = serde_json::from_str(&model.config.to_json()).unwrap_or_default();
         let network = NetworkGpu::new(gpu, &model).map_err(|source| ToolError::Engine {
             context: format!("uploading {}", path.display()),
             source,
         })?;
-        return Ok(Engine::Network { network: Box::new(network), config });
+        return Ok(Engine::Network { network: Box::new(network), config, trained_size });
     }
     let kernels = Classical::new(gpu)
         .map_err(|source| ToolError::Engine { context: "compiling the classical kernels".into(), source })?;
@@ -53,6 +65,15 @@ impl Engine {
         match self {
             Engine::Classical { .. } => "classical",
             Engine::Network { .. } => "network",
+        }
+    }
+
+    /// The processing size used without `--size`, if the mode has its own: weights made
+    /// at one size run at it (MODEL.md §6 `training.size`).
+    pub fn trained_size(&self) -> Option<ProcessingSize> {
+        match self {
+            Engine::Classical { .. } => None,
+            Engine::Network { trained_size, .. } => *trained_size,
         }
     }
 

@@ -53,7 +53,8 @@ pub struct ReconstructArgs {
     pub input: Input,
     pub out: PathBuf,
     pub views_per_chunk: usize,
-    /// None: [`ProcessingSize::default_for`] the first image.
+    /// None: the weights' training size if they record one, else
+    /// [`ProcessingSize::default_for`] the first image.
     pub size: Option<ProcessingSize>,
     /// Overrides every chunk's range.
     pub depth_range: Option<DepthRange>,
@@ -157,7 +158,10 @@ pub fn run_on(gpu: &Gpu, args: &ReconstructArgs) -> Result<Summary, ToolError> {
     }
     scene_checks::check_cameras(&scene)?;
     let first = &scene.views[0].camera;
-    let size = args.size.unwrap_or_else(|| ProcessingSize::default_for(first.width, first.height));
+    let size = args
+        .size
+        .or_else(|| engine.trained_size())
+        .unwrap_or_else(|| ProcessingSize::default_for(first.width, first.height));
     let sparse = engine.ranges_from_sparse_points().then(|| SparseDepths::new(&scene));
     let plan = plan_chunks(&scene, args, size, sparse.as_ref())?;
     let largest = plan.iter().map(|p| p.chunk.views.len()).max().unwrap_or(0);
