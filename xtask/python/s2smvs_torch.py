@@ -1,8 +1,8 @@
 """Independent PyTorch implementation of S2S-MVS as /shared/spec/MODEL.md defines it.
 
-Used ONLY to generate test fixtures (tests/fixtures/*.safetensors); never a runtime or CI
-dependency. Written from MODEL.md (§0-§6), not from the Rust code. Section numbers in the
-comments refer to MODEL.md.
+Used to generate the test fixtures (tests/fixtures/*.safetensors) and by the trainer
+(train.py); never a runtime or CI dependency. Written from MODEL.md (§0-§6), not from the
+Rust code. Section numbers in the comments refer to MODEL.md.
 
 Precision: the geometry (rebasing, depth range, ray directions, frustum box, global cost
 volume, per-view volumes, depth -> points) runs in float64; the network runs in float32.
@@ -345,6 +345,11 @@ class S2SMVS(nn.Module):
         self.trunk = Trunk(cfg)
         self.head = Head(cfg)
 
+    def forward(self, images, K, R, t, user_range=None, ablation: str = "none",
+                sampler: str = "formula"):
+        """The module-level `forward` (so that DistributedDataParallel can wrap the model)."""
+        return forward(self, images, K, R, t, user_range, ablation, sampler)
+
 
 # ----------------------------------------------------------------------------------------
 # Geometry (§0-§3), float64
@@ -487,9 +492,13 @@ def cell_centres(lo, hi, n):
     return lo + (torch.arange(n, dtype=torch.float64) + 0.5) * (hi - lo) / n
 
 
-def global_cost_volume(K, R, t, centres, hyps, d_min, feats, H: int, W: int) -> CostVolume:
+def global_cost_volume(K, R, t, centres, hyps, d_min, feats, H: int, W: int,
+                       sampler: str = "formula") -> CostVolume:
     """§3: box, grid and the one-pass visibility-aware cost at cell centres.
-    feats: [V, C, H/4, W/4] float64 (already L2-normalised)."""
+    feats: [V, C, H/4, W/4] (already L2-normalised). sampler "formula" samples the features
+    by `bilinear_clamped` in feats' dtype (float64 for the fixtures); "grid_sample" uses
+    PyTorch's `grid_sample` (align_corners=False, border padding: the same taps, checked
+    equal by make_fixtures.py) in float32, which the trainer uses for speed."""
     T = hyps.shape[0]
     lo, hi = frustum_box(K, R, centres, hyps, d_min, H, W)
     gu, gv, gz = grid_cells(lo, hi, K, H, W, T)
@@ -498,25 +507,39 @@ def global_cost_volume(K, R, t, centres, hyps, d_min, feats, H: int, W: int) -> 
     cz = torch.exp(cell_centres(lo[2], hi[2], gz))
     Z, Vv, U = torch.meshgrid(cz, cv, cu, indexing="ij")  # [gz, gv, gu]
     p = torch.stack([U * Z, Vv * Z, Z], dim=-1)
+    x = torch.einsum("vij,zyxj->vzyxi", R, p) + t[:, None, None, None, :]  # [V, gz, gv, gu, 3]
+    xz = x[..., 2]
+    front = xz > 0
+    safe_z = torch.where(front, xz, torch.ones_like(xz))
+    xi = K[:, 0, 0, None, None, None] * x[..., 0] / safe_z + K[:, 0, 2, None, None, None]
+    yi = K[:, 1, 1, None, None, None] * x[..., 1] / safe_z + K[:, 1, 2, None, None, None]
+    sees = front & (xi >= 0) & (xi <= W) & (yi >= 0) & (yi <= H)
+    xi = torch.where(sees, xi, torch.zeros_like(xi))
+    yi = torch.where(sees, yi, torch.zeros_like(yi))
+    if sampler == "grid_sample":
+        # Normalised x = (2·index + 1)/w4 − 1 with index = x/4 − 0.5, i.e. 2x/W − 1.
+        grid = torch.stack([2.0 * xi / W - 1.0, 2.0 * yi / H - 1.0], dim=-1)
+        grid = grid.reshape(K.shape[0], -1, 1, 2).to(torch.float32)
+        f = F.grid_sample(feats.to(torch.float32), grid, mode="bilinear", padding_mode="border",
+                          align_corners=False)[..., 0]  # [V, C, cells]
+        f = f * sees.reshape(K.shape[0], 1, -1)
+        S = f.sum(0)
+        Q = (f * f).sum((0, 1))
+        n = sees.reshape(K.shape[0], -1).sum(0).to(torch.float32)
+        denom = torch.where(n >= 2, n * (n - 1), torch.ones_like(n))
+        c = torch.where(n >= 2, ((S * S).sum(0) - Q) / denom, torch.zeros_like(n))
+        c = c.reshape(gz, gv, gu).to(torch.float64)
+        return CostVolume(lo, hi, (gu, gv, gz), c, n.reshape(gz, gv, gu).to(torch.float64))
     nf = feats.shape[1]
-    S = torch.zeros(gz, gv, gu, nf, dtype=torch.float64)
-    Q = torch.zeros(gz, gv, gu, dtype=torch.float64)
+    S = torch.zeros(gz, gv, gu, nf, dtype=feats.dtype)
+    Q = torch.zeros(gz, gv, gu, dtype=feats.dtype)
     n = torch.zeros(gz, gv, gu, dtype=torch.float64)
     for i in range(K.shape[0]):
-        x = p @ R[i].T + t[i]
-        xz = x[..., 2]
-        front = xz > 0
-        safe_z = torch.where(front, xz, torch.ones_like(xz))
-        xi = K[i, 0, 0] * x[..., 0] / safe_z + K[i, 0, 2]
-        yi = K[i, 1, 1] * x[..., 1] / safe_z + K[i, 1, 2]
-        sees = front & (xi >= 0) & (xi <= W) & (yi >= 0) & (yi <= H)
-        xi = torch.where(sees, xi, torch.zeros_like(xi))
-        yi = torch.where(sees, yi, torch.zeros_like(yi))
-        f = bilinear_clamped(feats[i], xi / 4.0 - 0.5, yi / 4.0 - 0.5)
-        f = f * sees[..., None]
+        f = bilinear_clamped(feats[i], xi[i] / 4.0 - 0.5, yi[i] / 4.0 - 0.5)
+        f = f * sees[i][..., None]
         S += f
         Q += (f * f).sum(-1)
-        n += sees.to(torch.float64)
+        n += sees[i].to(torch.float64)
     denom = torch.where(n >= 2, n * (n - 1), torch.ones_like(n))
     c = torch.where(n >= 2, ((S * S).sum(-1) - Q) / denom, torch.zeros_like(n))
     return CostVolume(lo, hi, (gu, gv, gz), c, n)
@@ -558,11 +581,22 @@ def normalise_images(images):
     return (images - mean) / std
 
 
-@torch.no_grad()
-def run(model: S2SMVS, images, K, R, t, user_range=None):
-    """images [V,3,H,W] RGB in [0,1]; K, R [V,3,3]; t [V,3] world-to-camera (not rebased).
-    Returns a dict of every intermediate listed in the fixture spec."""
-    model.eval()
+# Ablations of the paper's Table 2 (MODEL.md terms): the model keeps every §6 tensor,
+# and the forward leaves one prior out. Without the ray map (§2, §5.2) the encoder tokens
+# go straight to the cost merge; without the global cost volume (§3, §5.3) the matcher,
+# the cost volume and the cost merge are skipped and the ray-merged tokens enter the
+# trunk. A file trained so is not what the engine runs (the engine always applies both),
+# so such weights are evaluated with this forward.
+ABLATIONS = ("none", "no_ray_map", "no_cost_volume")
+
+
+def forward(model: S2SMVS, images, K, R, t, user_range=None, ablation: str = "none",
+            sampler: str = "formula"):
+    """The network on one sample, differentiable in the weights. images [V,3,H,W] RGB in
+    [0,1]; K, R [V,3,3]; t [V,3] world-to-camera (not rebased). Returns a dict of every
+    intermediate listed in the fixture spec (`run` is this without gradients); `sampler`
+    is `global_cost_volume`'s."""
+    assert ablation in ABLATIONS, ablation
     cfg = model.cfg
     V, _, H, W = images.shape
     assert H % 28 == 0 and W % 28 == 0
@@ -581,22 +615,31 @@ def run(model: S2SMVS, images, K, R, t, user_range=None):
     rays64, dirs = ray_map(K, Rr, c, scale, H, W)
 
     img = normalise_images(images.to(torch.float32))
-
-    # §3 matching features, L2-normalised over channels (zero stays zero).
-    fm = model.matcher(img)
-    norm = fm.norm(dim=1, keepdim=True)
-    fm = torch.where(norm > 0, fm / torch.where(norm > 0, norm, torch.ones_like(norm)),
-                     torch.zeros_like(fm))
-    cv = global_cost_volume(K, Rr, tr, c, hyps, d_min, fm.to(torch.float64), H, W)
-    hc, wc = 2 * H // p, 2 * W // p
-    vols64, inside, margin = per_view_volumes(K, Rr, c, hyps, cv, hc, wc, H, W)
-
+    out = {}
     # §5.1-5.3
     enc = model.encoder(img)
-    r = model.ray_embed(rays64.to(torch.float32))
-    x = model.ray_merge(torch.cat([enc, r], dim=-1))
-    ct = model.cost_embed(vols64.to(torch.float32))
-    x = model.cost_merge(torch.cat([x, ct], dim=-1))
+    x = enc
+    if ablation != "no_ray_map":
+        r = model.ray_embed(rays64.to(torch.float32))
+        x = model.ray_merge(torch.cat([x, r], dim=-1))
+    if ablation != "no_cost_volume":
+        # §3 matching features, L2-normalised over channels (zero stays zero).
+        fm = model.matcher(img)
+        norm = fm.norm(dim=1, keepdim=True)
+        fm = torch.where(norm > 0, fm / torch.where(norm > 0, norm, torch.ones_like(norm)),
+                         torch.zeros_like(fm))
+        cv = global_cost_volume(K, Rr, tr, c, hyps, d_min, fm.to(torch.float64), H, W, sampler)
+        hc, wc = 2 * H // p, 2 * W // p
+        vols64, inside, margin = per_view_volumes(K, Rr, c, hyps, cv, hc, wc, H, W)
+        ct = model.cost_embed(vols64.to(torch.float32))
+        x = model.cost_merge(torch.cat([x, ct], dim=-1))
+        out.update({
+            "matcher_features": fm,
+            "frustum_lo": cv.lo, "frustum_hi": cv.hi,
+            "grid_cells": torch.tensor(cv.cells, dtype=torch.float64),
+            "global_volume": cv.volume, "global_seeing": cv.seeing,
+            "view_volumes": vols64, "view_inside": inside, "view_margin": margin,
+        })
     merged = x
     # §5.4
     steps = model.trunk(x, h, w)
@@ -609,21 +652,25 @@ def run(model: S2SMVS, images, K, R, t, user_range=None):
     points_head = raw64[:, 1:4].permute(0, 2, 3, 1)
     conf = 1.0 + torch.exp(raw64[:, 4])
 
-    return {
-        "R_rebased": Rr, "t_rebased": tr, "centres": c, "scale": scale,
+    out.update({
+        "K": K, "R_rebased": Rr, "t_rebased": tr, "centres": c, "scale": scale,
         "depth_range": torch.stack([d_min, d_max]),
         "hypotheses": hyps,
-        "ray_map": rays64,
-        "matcher_features": fm,
-        "frustum_lo": cv.lo, "frustum_hi": cv.hi,
-        "grid_cells": torch.tensor(cv.cells, dtype=torch.float64),
-        "global_volume": cv.volume, "global_seeing": cv.seeing,
-        "view_volumes": vols64, "view_inside": inside, "view_margin": margin,
+        "ray_map": rays64, "directions": dirs,
         "encoder_tokens": enc, "merged_tokens": merged,
         "trunk_steps": steps,
         "head_raw": raw,
         "depth": depth, "points": points, "points_head": points_head, "confidence": conf,
-    }
+    })
+    return out
+
+
+@torch.no_grad()
+def run(model: S2SMVS, images, K, R, t, user_range=None, ablation: str = "none",
+        sampler: str = "formula"):
+    """`forward` in eval mode without gradients (what the fixtures record)."""
+    model.eval()
+    return forward(model, images, K, R, t, user_range, ablation, sampler)
 
 
 def expected_weight_names(cfg, encoder_prefix="encoder."):

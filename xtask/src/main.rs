@@ -5,6 +5,7 @@ mod bench_kernels;
 mod bench_network;
 mod bench_spatial;
 mod eval_suite;
+mod eval_table;
 mod training_scenes;
 
 use std::process::ExitCode;
@@ -32,6 +33,10 @@ tasks:
         N generated scenes of the tune split (seeds S.., every family in turn; default
         8 views at 476x644, seed 0): COLMAP text model, PNGs, ground-truth depth .npy and
         scene.json each, and DIR/scenes.json; held-out seeds are refused
+  eval-table --scenes DIR [--weights FILE] [--pred NAME=DIR ...] [--json FILE]
+        MODEL.md §7 metrics on generated scenes: the classical first stage, the full
+        classical mode, the network (engine) and depth maps written elsewhere (the
+        trainer's ablations, xtask/python/evaluate.py); means over the scenes
   init-weights --config tiny|base --seed N --out FILE
         deterministic random S2S-MVS weights (safetensors, MODEL.md §6)
   check-ply FILE
@@ -44,6 +49,7 @@ fn main() -> ExitCode {
         Some("bench-spatial") => bench_spatial::run(&args[1..]),
         Some("bench-network") => bench_network::run(&args[1..]),
         Some("bench-kernels") => bench_kernels::run(&args[1..]),
+        Some("eval-table") => eval_table::run(&args[1..]),
         Some("init-weights") => init_weights(&args[1..]),
         Some("training-scenes") => training_scenes::run(&args[1..]),
         Some("eval-suite") => eval_suite::run(&args[1..]),
