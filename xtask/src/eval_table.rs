@@ -195,7 +195,9 @@ pub fn run(args: &[String]) -> Result<(), String> {
         );
         let keys =
             ["auc_05", "auc_10", "abs_rel", "inlier_103", "coverage", "kept_abs_rel", "kept_inlier_103"];
-        summary.insert(name.clone(), keys.iter().zip(cols).map(|(k, v)| (k.to_string(), v.into())).collect());
+        let figures: serde_json::Map<String, serde_json::Value> =
+            keys.iter().zip(cols).map(|(k, v)| (k.to_string(), serde_json::Value::from(v))).collect();
+        summary.insert(name.clone(), figures.into());
     }
     if let Some(path) = json_out {
         let scenes_json: serde_json::Map<String, serde_json::Value> = per_scene
