@@ -94,7 +94,7 @@ pub fn run(args: &[String]) -> Result<(), String> {
     }
     let monstree = match (monstree, monstree_dir.join("sparse").is_dir()) {
         (true, true) => {
-            Some(agreement_on_monstree(&gpu, &monstree_dir, monstree_size, &out.join("runs"), keep)?)
+            Some(agreement_on_monstree(&gpu, &monstree_dir, monstree_size, None, &out.join("runs"), keep)?)
         }
         (true, false) => {
             println!("monstree skipped: {} is absent (--monstree DIR)", monstree_dir.display());
@@ -179,17 +179,20 @@ fn compact(v: &Value) -> String {
     v.to_string().replace('"', "")
 }
 
-struct Monstree {
-    size: ProcessingSize,
-    total: SparseAgreement,
-    coverage: f64,
-    seconds: f64,
+pub(crate) struct Monstree {
+    pub size: ProcessingSize,
+    pub total: SparseAgreement,
+    pub coverage: f64,
+    pub seconds: f64,
 }
 
-fn agreement_on_monstree(
+/// The tool on monstree (classical, or the network with `weights`), scored by the share
+/// of sparse-point observations within 5% of its depth.
+pub(crate) fn agreement_on_monstree(
     gpu: &Gpu,
     data: &Path,
     size: Option<ProcessingSize>,
+    weights: Option<&Path>,
     runs: &Path,
     keep: bool,
 ) -> Result<Monstree, String> {
@@ -197,6 +200,7 @@ fn agreement_on_monstree(
     let out = runs.join("monstree");
     let args = ReconstructArgs {
         size,
+        weights: weights.map(Path::to_path_buf),
         overwrite: true,
         colmap: false,
         ..ReconstructArgs::new(input.clone(), out.clone())
@@ -222,7 +226,8 @@ fn agreement_on_monstree(
         std::fs::remove_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
     }
     println!(
-        "monstree at {}: {:.3} of {} observations within 5%, coverage {coverage:.3}, {seconds:.0} s",
+        "monstree ({}) at {}: {:.3} of {} observations within 5%, coverage {coverage:.3}, {seconds:.0} s",
+        if weights.is_some() { "network" } else { "classical" },
         report.processing_size,
         total.share(),
         total.observations

@@ -7,46 +7,29 @@
 //! network's input as they are). Every view of a scene is one chunk. Ranges are the
 //! tool's: the classical mode's from the sparse points its views observe, the
 //! network's from MODEL.md §1. An extra method `NAME=DIR` reads `DIR/<scene>/<stem>.npy`.
-//! Figures per method are means over scenes of each scene's pooled metrics, plus, for
-//! a method that leaves pixels out, AbsRel and inlier over the pixels it kept (§7).
+//! Figures per method are means over scenes of each scene's pooled metrics, with AbsRel
+//! and inlier over the pixels it kept (§7) for a method that leaves pixels out.
+//! With `--split tune|heldout` the split's suite (`split::suite`, `--per-family N`
+//! scenes of every generated family, `--views V` at `--size HxW`) is first rendered
+//! into `--scenes DIR`, where it is missing. `--monstree DIR` (real photos) also runs the
+//! tool there, classical and with `--weights`, at `--monstree-size` (default: the
+//! tool's), scored by sparse-point agreement (`eval::sparse_agreement`, as eval-suite).
 
+use crate::eval_suite::agreement_on_monstree;
 use crate::flag;
 use s2smvs::classical::{Classical, ClassicalSettings, Views};
 use s2smvs::network::NetworkGpu;
 use s2smvs::tool::depth_range::{self, SparseDepths};
+use s2smvs::tool::processing_size::ProcessingSize;
 use s2smvs::Gpu;
 use s2smvs_geometry::{rebase_to_first_view, Camera, DepthRange};
 use s2smvs_input::{load_view_image, read_colmap};
 use s2smvs_outputs::{evaluate, npy, EvalView, Metrics};
+use s2smvs_scene::split::{suite, Split};
+use s2smvs_scene::{render, write_scene};
 use std::path::{Path, PathBuf};
 
-/// One method's figures on one scene.
-#[derive(Debug, Clone, Copy, serde::Serialize)]
-struct Row {
-    #[serde(flatten)]
-    metrics: Metrics,
-    /// AbsRel and inlier over the pixels with a prediction.
-    kept_abs_rel: f64,
-    kept_inlier_103: f64,
-}
-
-fn kept(cameras: &[Camera], pred: &[Vec<f32>], gt: &[Vec<f32>]) -> (f64, f64) {
-    let (mut n, mut abs_rel, mut inliers) = (0u64, 0.0, 0u64);
-    for ((_, p), g) in cameras.iter().zip(pred).zip(gt) {
-        for (&p, &g) in p.iter().zip(g) {
-            let ok = |d: f32| d.is_finite() && d > 0.0;
-            if ok(p) && ok(g) {
-                let (p, g) = (p as f64, g as f64);
-                n += 1;
-                abs_rel += (p - g).abs() / g;
-                inliers += ((g / p).max(p / g) < 1.03) as u64;
-            }
-        }
-    }
-    (abs_rel / n as f64, inliers as f64 / n as f64)
-}
-
-fn score(cameras: &[Camera], pred: &[Vec<f32>], gt: &[Vec<f32>]) -> Result<Row, String> {
+fn score(cameras: &[Camera], pred: &[Vec<f32>], gt: &[Vec<f32>]) -> Result<Metrics, String> {
     let views = cameras
         .iter()
         .zip(pred.iter().zip(gt))
@@ -54,9 +37,7 @@ fn score(cameras: &[Camera], pred: &[Vec<f32>], gt: &[Vec<f32>]) -> Result<Row, 
         .map(|(i, (c, (p, g)))| EvalView::new(i, *c, p, g))
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| e.to_string())?;
-    let (_, metrics) = evaluate(&views);
-    let (kept_abs_rel, kept_inlier_103) = kept(cameras, pred, gt);
-    Ok(Row { metrics, kept_abs_rel, kept_inlier_103 })
+    Ok(evaluate(&views).1)
 }
 
 fn split(flat: Vec<f32>, views: usize) -> Vec<Vec<f32>> {
@@ -89,6 +70,22 @@ pub fn run(args: &[String]) -> Result<(), String> {
         }
     }
     let json_out = flag(args, "--json")?.map(PathBuf::from);
+    if let Some(name) = flag(args, "--split")? {
+        let split =
+            Split::from_name(name).ok_or_else(|| format!("--split {name}: expected tune or heldout"))?;
+        let (height, width) = crate::size(flag(args, "--size")?.unwrap_or("84x112"))?;
+        let number = |flag_name: &str, default: usize| -> Result<usize, String> {
+            flag(args, flag_name)?
+                .map_or(Ok(default), |v| v.parse().map_err(|e| format!("{flag_name} {v}: {e}")))
+        };
+        let (views, per_family) = (number("--views", 4)?, number("--per-family", 1)?);
+        for spec in suite(split, per_family, views, width, height) {
+            let dir = scenes_dir.join(format!("s{}_{}", spec.seed, spec.family.name()));
+            if !dir.join("gt").is_dir() {
+                write_scene(&render(&spec), &dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+            }
+        }
+    }
     let mut scenes: Vec<PathBuf> = std::fs::read_dir(&scenes_dir)
         .map_err(|e| format!("{}: {e}", scenes_dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -115,7 +112,7 @@ pub fn run(args: &[String]) -> Result<(), String> {
     }
     methods.extend(extra.iter().map(|(n, _)| n.clone()));
 
-    let mut per_scene: Vec<(String, Vec<Row>)> = Vec::new();
+    let mut per_scene: Vec<(String, Vec<Metrics>)> = Vec::new();
     for dir in &scenes {
         let name = dir.file_name().unwrap().to_string_lossy().to_string();
         let input = read_colmap(&dir.join("sparse"), &dir.join("images")).map_err(|e| e.to_string())?;
@@ -158,13 +155,33 @@ pub fn run(args: &[String]) -> Result<(), String> {
             rows.push(score(&cameras, &depth, &gt)?);
         }
         let line: Vec<String> =
-            rows.iter().map(|r| format!("{:.3}/{:.3}", r.metrics.abs_rel, r.metrics.inlier_103)).collect();
+            rows.iter().map(|r| format!("{:.3}/{:.3}", r.abs_rel, r.inlier_103)).collect();
         println!("{name}: AbsRel/inlier {}", line.join("  "));
         per_scene.push((name, rows));
     }
 
+    let mut monstree = Vec::new();
+    if let Some(dir) = flag(args, "--monstree")? {
+        let size =
+            flag(args, "--monstree-size")?.map(|v| v.parse::<ProcessingSize>().map_err(|e| e.to_string()));
+        let size = size.transpose()?;
+        let runs = scenes_dir.join("monstree-runs");
+        for w in [None, weights.as_deref()].into_iter().take(if weights.is_some() { 2 } else { 1 }) {
+            let m = agreement_on_monstree(&gpu, Path::new(dir), size, w, &runs, false)?;
+            monstree.push(serde_json::json!({
+                "method": if w.is_some() { "network" } else { "classical" },
+                "size": m.size.to_string(),
+                "within_5_percent": m.total.share(),
+                "observations": m.total.observations,
+                "coverage": m.coverage,
+                "seconds": m.seconds,
+            }));
+        }
+    }
+
     let n = per_scene.len() as f64;
-    let mean = |m: usize, f: &dyn Fn(&Row) -> f64| per_scene.iter().map(|(_, r)| f(&r[m])).sum::<f64>() / n;
+    let mean =
+        |m: usize, f: &dyn Fn(&Metrics) -> f64| per_scene.iter().map(|(_, r)| f(&r[m])).sum::<f64>() / n;
     println!(
         "\nmeans over {} scenes ({}):\n{:<34}{:>9}{:>9}{:>9}{:>9}{:>9}{:>11}{:>11}",
         per_scene.len(),
@@ -181,13 +198,13 @@ pub fn run(args: &[String]) -> Result<(), String> {
     let mut summary = serde_json::Map::new();
     for (m, name) in methods.iter().enumerate() {
         let cols = [
-            mean(m, &|r| r.metrics.auc_05),
-            mean(m, &|r| r.metrics.auc_10),
-            mean(m, &|r| r.metrics.abs_rel),
-            mean(m, &|r| r.metrics.inlier_103),
-            mean(m, &|r| r.metrics.coverage),
-            mean(m, &|r| r.kept_abs_rel),
-            mean(m, &|r| r.kept_inlier_103),
+            mean(m, &|r| r.auc_05),
+            mean(m, &|r| r.auc_10),
+            mean(m, &|r| r.abs_rel),
+            mean(m, &|r| r.inlier_103),
+            mean(m, &|r| r.coverage),
+            mean(m, &|r| r.abs_rel_kept),
+            mean(m, &|r| r.inlier_103_kept),
         ];
         println!(
             "{name:<34}{:>9.4}{:>9.4}{:>9.4}{:>9.4}{:>9.4}{:>11.4}{:>11.4}",
@@ -208,7 +225,7 @@ pub fn run(args: &[String]) -> Result<(), String> {
                 (s.clone(), serde_json::Value::Object(by_method))
             })
             .collect();
-        let doc = serde_json::json!({ "means": summary, "scenes": scenes_json });
+        let doc = serde_json::json!({ "means": summary, "scenes": scenes_json, "monstree": monstree });
         std::fs::write(&path, serde_json::to_vec_pretty(&doc).unwrap())
             .map_err(|e| format!("{}: {e}", path.display()))?;
         println!("wrote {}", path.display());

@@ -33,10 +33,13 @@ tasks:
         N generated scenes of the tune split (seeds S.., every family in turn; default
         8 views at 476x644, seed 0): COLMAP text model, PNGs, ground-truth depth .npy and
         scene.json each, and DIR/scenes.json; held-out seeds are refused
-  eval-table --scenes DIR [--weights FILE] [--pred NAME=DIR ...] [--json FILE]
+  eval-table --scenes DIR [--split tune|heldout [--per-family N] [--views V] [--size HxW]]
+             [--weights FILE] [--pred NAME=DIR ...] [--monstree DIR [--monstree-size HxW]] [--json FILE]
         MODEL.md §7 metrics on generated scenes: the classical first stage, the full
         classical mode, the network (engine) and depth maps written elsewhere (the
-        trainer's ablations, xtask/python/evaluate.py); means over the scenes
+        trainer's ablations, xtask/python/evaluate.py); means over the scenes; --split
+        first renders that split's suite into DIR (default 1 per family, 4 views, 84x112);
+        --monstree adds the sparse-point agreement of the classical mode and the network
   init-weights --config tiny|base --seed N --out FILE
         deterministic random S2S-MVS weights (safetensors, MODEL.md §6)
   check-ply FILE

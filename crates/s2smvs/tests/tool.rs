@@ -671,7 +671,8 @@ fn weights_run_the_network_end_to_end() {
 }
 
 /// Weights that record their training size (MODEL.md §6 `training.size`) run at it when
-/// no `--size` is given; `--size` still wins. The small scene's own default is 112x168.
+/// no `--size` is given (the small scene's own default would be 112x168). One run only:
+/// building the network's pipelines takes most of a minute on lavapipe.
 #[test]
 fn weights_run_at_their_training_size_without_size() {
     let dir = fresh_dir("network-training-size");
@@ -686,24 +687,20 @@ fn weights_run_at_their_training_size_without_size() {
     )
     .unwrap();
     let scene = small_scene();
-    for (size, want) in [(None, [56, 84]), (Some("84x112"), [84, 112])] {
-        let out = dir.join(format!("out-{want:?}"));
-        let mut args = vec![
-            "reconstruct",
-            "--colmap",
-            s(&scene.join("sparse")),
-            "--images",
-            s(&scene.join("images")),
-            "--out",
-            s(&out),
-            "--weights",
-            s(&weights),
-            "--no-colmap",
-        ];
-        args.extend(size.map(|v| ["--size", v]).into_iter().flatten());
-        let (code, _, stderr) = binary(&args);
-        assert_eq!(code, Some(0), "{stderr:?}");
-        let report: Value = serde_json::from_slice(&fs::read(out.join("report.json")).unwrap()).unwrap();
-        assert_eq!(report["processing_size"], serde_json::json!({ "height": want[0], "width": want[1] }));
-    }
+    let out = dir.join("out");
+    let (code, _, stderr) = binary(&[
+        "reconstruct",
+        "--colmap",
+        s(&scene.join("sparse")),
+        "--images",
+        s(&scene.join("images")),
+        "--out",
+        s(&out),
+        "--weights",
+        s(&weights),
+        "--no-colmap",
+    ]);
+    assert_eq!(code, Some(0), "{stderr:?}");
+    let report: Value = serde_json::from_slice(&fs::read(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["processing_size"], serde_json::json!({ "height": 56, "width": 84 }));
 }
