@@ -106,6 +106,8 @@ def parse_args(argv=None):
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--export", help="write the checkpoint's weights as §6 safetensors and exit")
     p.add_argument("--export-dtype", default="f32", choices=("f32", "f16"))
+    p.add_argument("--export-note", default=None,
+                   help="text for the training entry's `data_note` (e.g. how the data was made)")
     a = p.parse_args(argv)
     h, _, w = a.size.lower().partition("x")
     if not (h.isdigit() and w.isdigit()) or int(h) % 28 or int(w) % 28 or not int(h) or not int(w):
@@ -367,7 +369,7 @@ def training_metadata(ck) -> dict:
     }
 
 
-def export(run_dir: str, path: str, dtype: str):
+def export(run_dir: str, path: str, dtype: str, note=None):
     ck = torch.load(os.path.join(run_dir, "checkpoint.pt"), map_location="cpu", weights_only=False)
     cfg = ck["config"]
     want = torch.float16 if dtype == "f16" else torch.float32
@@ -386,7 +388,8 @@ def export(run_dir: str, path: str, dtype: str):
     meta = {
         "format": "s2s-mvs", "format_version": "1",
         "config": json.dumps({k: cfg[k] for k in s2s.CONFIG_KEYS}, separators=(",", ":")),
-        "training": json.dumps(training_metadata(ck), separators=(",", ":")),
+        "training": json.dumps({**training_metadata(ck), **({"data_note": note} if note else {})},
+                               separators=(",", ":")),
     }
     tmp = f"{path}.tmp-{os.getpid()}"
     save_file(tensors, tmp, meta)
@@ -531,7 +534,7 @@ class _Null:
 def main(argv=None):
     a = parse_args(argv)
     if a.export:
-        meta = export(a.out, a.export, a.export_dtype)
+        meta = export(a.out, a.export, a.export_dtype, a.export_note)
         print(f"wrote {a.export}: training {meta['training']}")
         return
     if not a.data:
