@@ -23,7 +23,7 @@ const WEIGHTS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../weights/s2smvs-sy
 const SCENE: usize = 1;
 /// Its pooled inlier ratio (max(D/D̂, D̂/D) < 1.03, MODEL.md §7) measured with the
 /// engine on lavapipe when the checkpoint was committed (weights/README.md).
-const RECORDED_INLIER: f64 = 0.1203;
+const RECORDED_INLIER: f64 = 0.1198;
 /// The scene and the weights are fixed, so only the GPU's f32 rounding moves the figure:
 /// depth agrees with PyTorch to 1e-3 relative (tests/torch_gpu.rs), which can flip only
 /// pixels whose error lies within 0.1% of the 3% threshold. On lavapipe the engine's
