@@ -96,4 +96,4 @@ def test_total_on_a_forward_is_the_sum_and_ignores_invalid_pixels(tmp_path):
     assert float(raw.grad[:, :, 10:20, 10:20].abs().max()) > 0.0
     gt2 = sample.depth.clone()
     gt2[:, :3, :4] = -7.0  # still invalid
-    assert float(losses.s2smvs_loss(out, gt2)["loss"]) == float(terms["loss"])
+    assert float(losses.s2smvs_loss(out, gt2)["loss"].detach()) == float(terms["loss"].detach())
