@@ -6,6 +6,7 @@ mod bench_network;
 mod bench_scale;
 mod bench_spatial;
 mod eval_suite;
+mod eval_table;
 mod slurm_check;
 mod training_scenes;
 
@@ -44,6 +45,13 @@ tasks:
   k8s-check [--kubernetes-version 1.29.0,1.33.0]
         validates deploy/k8s/*.yaml against the Kubernetes schema of each version, strictly
         (python3 with kubernetes-validate: pip install kubernetes-validate)
+  eval-table --scenes DIR [--split tune|heldout [--per-family N] [--views V] [--size HxW]]
+             [--weights FILE] [--pred NAME=DIR ...] [--monstree DIR [--monstree-size HxW]] [--json FILE]
+        MODEL.md §7 metrics on generated scenes: the classical first stage, the full
+        classical mode, the network (engine) and depth maps written elsewhere (the
+        trainer's ablations, xtask/python/evaluate.py); means over the scenes; --split
+        first renders that split's suite into DIR (default 1 per family, 4 views, 84x112);
+        --monstree adds the sparse-point agreement of the classical mode and the network
   init-weights --config tiny|base --seed N --out FILE
         deterministic random S2S-MVS weights (safetensors, MODEL.md §6)
   check-ply FILE
@@ -61,6 +69,7 @@ fn main() -> ExitCode {
         Some("bench-scale-fuse") => bench_scale::run_fuse(&args[1..]),
         Some("slurm-check") => slurm_check::run(&args[1..]),
         Some("k8s-check") => k8s_check(&args[1..]),
+        Some("eval-table") => eval_table::run(&args[1..]),
         Some("init-weights") => init_weights(&args[1..]),
         Some("training-scenes") => training_scenes::run(&args[1..]),
         Some("eval-suite") => eval_suite::run(&args[1..]),

@@ -669,3 +669,38 @@ fn weights_run_the_network_end_to_end() {
         assert!(points.iter().all(|p| p.is_finite()));
     }
 }
+
+/// Weights that record their training size (MODEL.md §6 `training.size`) run at it when
+/// no `--size` is given (the small scene's own default would be 112x168). One run only:
+/// building the network's pipelines takes most of a minute on lavapipe.
+#[test]
+fn weights_run_at_their_training_size_without_size() {
+    let dir = fresh_dir("network-training-size");
+    let weights = dir.join("trained.safetensors");
+    let config = s2smvs_network::Config::tiny();
+    let training = r#"{"size":"56x84","views":3,"note":"random weights"}"#;
+    s2smvs_network::save_safetensors_with_training(
+        &weights,
+        &config,
+        Some(training),
+        &s2smvs_network::init_weights(&config, 1),
+    )
+    .unwrap();
+    let scene = small_scene();
+    let out = dir.join("out");
+    let (code, _, stderr) = binary(&[
+        "reconstruct",
+        "--colmap",
+        s(&scene.join("sparse")),
+        "--images",
+        s(&scene.join("images")),
+        "--out",
+        s(&out),
+        "--weights",
+        s(&weights),
+        "--no-colmap",
+    ]);
+    assert_eq!(code, Some(0), "{stderr:?}");
+    let report: Value = serde_json::from_slice(&fs::read(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["processing_size"], serde_json::json!({ "height": 56, "width": 84 }));
+}

@@ -363,7 +363,10 @@ pub fn prepare(gpu: &Gpu, args: &ReconstructArgs) -> Result<Prepared, ToolError>
     }
     scene_checks::check_cameras(&scene)?;
     let first = &scene.views[0].camera;
-    let size = args.size.unwrap_or_else(|| ProcessingSize::default_for(first.width, first.height));
+    let size = args
+        .size
+        .or_else(|| engine.trained_size())
+        .unwrap_or_else(|| ProcessingSize::default_for(first.width, first.height));
     let sparse = engine.ranges_from_sparse_points().then(|| SparseDepths::new(&scene));
     let chunks = plan_chunks(&scene, args, size, sparse.as_ref())?;
     let largest = chunks.iter().map(|c| c.views.len()).max().unwrap_or(0);

@@ -48,7 +48,8 @@ pub struct ReconstructArgs {
     pub input: Input,
     pub out: PathBuf,
     pub views_per_chunk: usize,
-    /// None: [`ProcessingSize::default_for`] the first image.
+    /// None: the weights' training size if they record one, else
+    /// [`ProcessingSize::default_for`] the first image.
     pub size: Option<ProcessingSize>,
     /// Overrides every chunk's range.
     pub depth_range: Option<DepthRange>,
